@@ -1,0 +1,1 @@
+"""objservo's processes: each subfolder holds one component, its pure core and its thin node."""

@@ -1,0 +1,1 @@
+"""The shared vocabulary: message types, wire encoding, key expressions, frames, Zenoh config."""
