@@ -1,0 +1,1 @@
+"""Operator tools: the Zenoh router, topic echo, e-stop."""

@@ -1,0 +1,55 @@
+"""`objservo router`, `objservo echo`, `objservo estop`."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _configure_router(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                        help="endpoint to listen on (repeatable); default tcp/127.0.0.1:7447")
+    parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration for the router")
+
+
+def _run_router(args: argparse.Namespace) -> int:
+    from components.tools.router import run_router
+
+    return run_router(args.listen, args.zenoh_config)
+
+
+def _configure_echo(parser: argparse.ArgumentParser) -> None:
+    from interfaces import session
+
+    parser.add_argument("topic", help="component/topic, e.g. controller/cmd_vel, or camera/status")
+    parser.add_argument("--robot", default="robot1", help="robot id (default robot1)")
+    parser.add_argument("--count", type=int, default=0, help="exit after N messages (0: run until Ctrl-C)")
+    parser.add_argument("--timeout", type=float, default=0.0, help="exit with status 1 after S seconds")
+    session.add_arguments(parser)
+
+
+def _run_echo(args: argparse.Namespace) -> int:
+    from components.tools.echo import run_echo
+
+    return run_echo(args)
+
+
+def _configure_estop(parser: argparse.ArgumentParser) -> None:
+    from interfaces import session
+
+    parser.add_argument("action", choices=("engage", "reset"))
+    parser.add_argument("--robot", default="robot1")
+    parser.add_argument("--reason", default="operator")
+    session.add_arguments(parser)
+
+
+def _run_estop(args: argparse.Namespace) -> int:
+    from components.tools.echo import run_estop
+
+    return run_estop(args)
+
+
+def register(registry) -> None:  # noqa: ANN001 - components.cli.CommandRegistry
+    registry.add("router", "run a Zenoh router (a Python session in router mode)",
+                 _configure_router, _run_router)
+    registry.add("echo", "print the messages of one topic as JSON lines", _configure_echo, _run_echo)
+    registry.add("estop", "engage or reset a robot's emergency stop", _configure_estop, _run_estop)
