@@ -41,6 +41,7 @@ class CommandRegistry:
     def __init__(self) -> None:
         self.commands: dict[str, Command] = {}
         self.benches: dict[str, Command] = {}
+        self.runnables: dict[str, Command] = {}
 
     def add(self, name: str, help: str, configure: Configure, run: Run) -> None:
         self._insert(self.commands, Command(name, help, configure, run))
@@ -48,6 +49,10 @@ class CommandRegistry:
     def add_bench(self, name: str, help: str, configure: Configure, run: Run) -> None:
         """A benchmark, run as `objservo bench NAME`; by convention it takes --json."""
         self._insert(self.benches, Command(name, help, configure, run))
+
+    def add_runnable(self, name: str, help: str, configure: Configure, run: Run) -> None:
+        """A component's process, run as `objservo run NAME --config FILE`."""
+        self._insert(self.runnables, Command(name, help, configure, run))
 
     @staticmethod
     def _insert(table: dict[str, Command], command: Command) -> None:
@@ -90,11 +95,16 @@ def build_parser(registry: CommandRegistry) -> argparse.ArgumentParser:
         child = sub.add_parser(command.name, help=command.help, description=command.help)
         command.configure(child)
         child.set_defaults(_run=command.run)
-    if registry.benches:
-        bench = sub.add_parser("bench", help="benchmarks that print figures (and JSON with --json)")
-        bench_sub = bench.add_subparsers(dest="bench", metavar="BENCH", required=True)
-        for command in sorted(registry.benches.values(), key=lambda c: c.name):
-            child = bench_sub.add_parser(command.name, help=command.help, description=command.help)
+    for group, table, help_text in (
+        ("run", registry.runnables, "run one component's process"),
+        ("bench", registry.benches, "benchmarks that print figures (and JSON with --json)"),
+    ):
+        if not table:
+            continue
+        group_parser = sub.add_parser(group, help=help_text, description=help_text)
+        group_sub = group_parser.add_subparsers(dest=group, metavar=group.upper(), required=True)
+        for command in sorted(table.values(), key=lambda c: c.name):
+            child = group_sub.add_parser(command.name, help=command.help, description=command.help)
             command.configure(child)
             child.set_defaults(_run=command.run)
     return parser

@@ -95,3 +95,23 @@ def test_installed_objservo_help_lists_commands() -> None:
     assert result.returncode == 0
     for command in ("router", "echo", "estop"):
         assert command in result.stdout
+
+
+def test_diff_drive_kinematics_round_trip_and_exact_circle() -> None:
+    from interfaces.diff_drive import DiffDriveGeometry, integrate_unicycle
+
+    geometry = DiffDriveGeometry(wheel_radius_m=0.08, track_width_m=0.4)
+    left, right = geometry.wheel_speeds(0.5, 0.3)
+    assert geometry.body_twist(left, right) == pytest.approx((0.5, 0.3))
+    assert right > left  # ω > 0 turns left: the right wheel runs faster
+    # A full circle of radius v/ω returns to the start, and the midpoint is 2r away.
+    v, omega = 0.5, 0.25
+    period = 2 * math.pi / omega
+    half = integrate_unicycle(Pose2D(0, 0, 0), v, omega, period / 2)
+    assert (half.x, half.y) == pytest.approx((0.0, 2 * v / omega), abs=1e-12)
+    pose = Pose2D(0, 0, 0)
+    for _ in range(1000):
+        pose = integrate_unicycle(pose, v, omega, period / 1000)
+    assert (pose.x, pose.y, pose.yaw) == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+    with pytest.raises(ValueError, match="wheel_radius_m"):
+        DiffDriveGeometry(wheel_radius_m=0.0, track_width_m=0.4)

@@ -1,0 +1,60 @@
+"""Differential-drive kinematics, written once for the simulator, the motor driver and odometry.
+
+Body frame: x forward, y left, z up (frames.py). Wheel angular velocities are
+at the wheel (after the gearbox), positive when that wheel drives the robot
+forward; a mirrored motor's sign is the motor driver's business, not this one's.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from interfaces.frames import Pose2D, wrap_angle
+
+
+@dataclass(frozen=True)
+class DiffDriveGeometry:
+    wheel_radius_m: float
+    track_width_m: float  # distance between the wheels' contact points
+
+    def __post_init__(self) -> None:
+        for name in ("wheel_radius_m", "track_width_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {value}")
+
+    def wheel_speeds(self, v: float, omega: float) -> tuple[float, float]:
+        """(left, right) wheel angular velocities [rad/s] for body twist (v [m/s], ω [rad/s])."""
+        half = 0.5 * self.track_width_m
+        return (v - omega * half) / self.wheel_radius_m, (v + omega * half) / self.wheel_radius_m
+
+    def body_twist(self, left_rad_s: float, right_rad_s: float) -> tuple[float, float]:
+        """(v, ω) of the body for the given wheel angular velocities."""
+        r = self.wheel_radius_m
+        return 0.5 * r * (left_rad_s + right_rad_s), r * (right_rad_s - left_rad_s) / self.track_width_m
+
+    def pose_increment(self, left_delta_rad: float, right_delta_rad: float) -> Pose2D:
+        """Body-frame displacement for wheel rotations, assuming constant wheel speeds over the step.
+
+        Constant wheel speeds make the path an exact arc, so this is exact for the
+        simulator's piecewise-constant motors and the best estimate for odometry.
+        """
+        distance, heading = self.body_twist(left_delta_rad, right_delta_rad)
+        return arc_increment(distance, heading)
+
+
+def arc_increment(distance: float, heading_change: float) -> Pose2D:
+    """Body-frame displacement after travelling `distance` along an arc turning `heading_change`."""
+    if abs(heading_change) < 1e-9:
+        # Second-order series of sin(h)/h and (1 − cos h)/h: exact to rounding here.
+        return Pose2D(distance * (1.0 - heading_change**2 / 6.0), distance * heading_change / 2.0,
+                      heading_change)
+    radius = distance / heading_change
+    return Pose2D(radius * math.sin(heading_change), radius * (1.0 - math.cos(heading_change)),
+                  wrap_angle(heading_change))
+
+
+def integrate_unicycle(pose: Pose2D, v: float, omega: float, dt: float) -> Pose2D:
+    """Exact pose after holding (v, ω) for dt seconds (a straight line or a circular arc)."""
+    return pose.compose(arc_increment(v * dt, omega * dt))
