@@ -1,0 +1,219 @@
+"""Launch descriptions: which processes run, with which configs, on which host.
+
+A launch file is TOML:
+
+    [launch]
+    name = "sim-single-host"
+    [launch.variables]              # substituted as {name} in commands and env
+    robot = "robot1"
+
+    [[process]]
+    name = "sim"                    # log prefix and identity
+    command = ["objservo", "sim-world", "{scenario}", "--robot", "{robot}"]
+    host = "robot"                  # `objservo launch --host robot` runs only these
+    restart = "on-failure"          # "never" | "on-failure" | "always"
+    max_restarts = 3                # within `restart_window_s`, then it is left down
+    env = { OBJSERVO_LOG = "INFO" }
+    after = ["sim"]                 # start after these have started (no readiness check)
+    stop_timeout_s = 5.0            # SIGTERM, then SIGKILL after this
+
+Variables come from [launch.variables], overridden by `--set name=value`.
+Everything is checked on load; an error names the file, the process and the key.
+This module is pure: the process handling is in supervisor.py.
+"""
+
+from __future__ import annotations
+
+import enum
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+_NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+_VARIABLE = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)\}")
+
+
+class LaunchError(ValueError):
+    """A launch file that cannot be run as written."""
+
+
+class RestartPolicy(enum.Enum):
+    NEVER = "never"
+    ON_FAILURE = "on-failure"
+    ALWAYS = "always"
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    name: str
+    command: tuple[str, ...]
+    host: str = ""
+    restart: RestartPolicy = RestartPolicy.ON_FAILURE
+    max_restarts: int = 3
+    restart_window_s: float = 60.0
+    backoff_initial_s: float = 0.5
+    backoff_max_s: float = 10.0
+    stop_timeout_s: float = 5.0
+    env: dict[str, str] = field(default_factory=dict)
+    after: tuple[str, ...] = ()
+    cwd: str | None = None
+
+
+@dataclass(frozen=True)
+class LaunchSpec:
+    name: str
+    processes: tuple[ProcessSpec, ...]
+    variables: dict[str, str] = field(default_factory=dict)
+
+    def for_host(self, host: str | None) -> "LaunchSpec":
+        if not host:
+            return self
+        chosen = tuple(p for p in self.processes if p.host in ("", host))
+        if not chosen:
+            raise LaunchError(f"launch {self.name!r} has no process for host {host!r}")
+        return LaunchSpec(self.name, chosen, self.variables)
+
+
+_PROCESS_KEYS = {"name", "command", "host", "restart", "max_restarts", "restart_window_s",
+                 "backoff_initial_s", "backoff_max_s", "stop_timeout_s", "env", "after", "cwd"}
+
+
+def load_launch(path: Path, overrides: dict[str, str] | None = None) -> LaunchSpec:
+    try:
+        document = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise LaunchError(f"{path}: no such launch file") from None
+    except tomllib.TOMLDecodeError as error:
+        raise LaunchError(f"{path}: not valid TOML: {error}") from None
+    return parse_launch(document, source=str(path), overrides=overrides)
+
+
+def parse_launch(document: dict[str, Any], *, source: str = "<launch>",
+                 overrides: dict[str, str] | None = None) -> LaunchSpec:
+    header = document.get("launch", {})
+    if not isinstance(header, dict):
+        raise LaunchError(f"{source}: [launch] must be a table")
+    name = str(header.get("name", Path(source).stem))
+    variables = {str(k): str(v) for k, v in dict(header.get("variables", {})).items()}
+    variables.update(overrides or {})
+    raw_processes = document.get("process")
+    if not isinstance(raw_processes, list) or not raw_processes:
+        raise LaunchError(f"{source}: needs at least one [[process]]")
+    processes = [_parse_process(raw, index, source, variables) for index, raw in enumerate(raw_processes)]
+    names = [p.name for p in processes]
+    duplicates = {n for n in names if names.count(n) > 1}
+    if duplicates:
+        raise LaunchError(f"{source}: process names must be unique; repeated: {sorted(duplicates)}")
+    for process in processes:
+        unknown = [a for a in process.after if a not in names]
+        if unknown:
+            raise LaunchError(f"{source}: process {process.name!r}: 'after' names unknown processes {unknown}")
+    return LaunchSpec(name, tuple(start_order(processes, source)), variables)
+
+
+def _parse_process(raw: object, index: int, source: str, variables: dict[str, str]) -> ProcessSpec:
+    where = f"{source}: process #{index + 1}"
+    if not isinstance(raw, dict):
+        raise LaunchError(f"{where} must be a table")
+    name = raw.get("name")
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise LaunchError(f"{where}: 'name' must be 1-64 letters, digits, '_' or '-'")
+    where = f"{source}: process {name!r}"
+    unknown = set(raw) - _PROCESS_KEYS
+    if unknown:
+        raise LaunchError(f"{where}: unknown keys {sorted(unknown)}")
+    command = raw.get("command")
+    if not isinstance(command, list) or not command or not all(isinstance(c, str) for c in command):
+        raise LaunchError(f"{where}: 'command' must be a non-empty list of strings")
+    try:
+        restart = RestartPolicy(raw.get("restart", "on-failure"))
+    except ValueError:
+        raise LaunchError(f"{where}: 'restart' must be one of "
+                          f"{[p.value for p in RestartPolicy]}") from None
+    numbers: dict[str, float] = {}
+    for key, default, minimum in (("max_restarts", 3, 0), ("restart_window_s", 60.0, 0.1),
+                                  ("backoff_initial_s", 0.5, 0.0), ("backoff_max_s", 10.0, 0.0),
+                                  ("stop_timeout_s", 5.0, 0.1)):
+        value = raw.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or value < minimum:
+            raise LaunchError(f"{where}: {key!r} must be a number >= {minimum}, got {value!r}")
+        numbers[key] = value
+    env = raw.get("env", {})
+    if not isinstance(env, dict) or not all(isinstance(v, (str, int, float)) for v in env.values()):
+        raise LaunchError(f"{where}: 'env' must be a table of strings")
+    after = raw.get("after", [])
+    if not isinstance(after, list) or not all(isinstance(a, str) for a in after):
+        raise LaunchError(f"{where}: 'after' must be a list of process names")
+
+    def substitute(text: str) -> str:
+        def one(match: re.Match[str]) -> str:
+            key = match.group(1)
+            if key not in variables:
+                raise LaunchError(f"{where}: variable {{{key}}} is not set "
+                                  f"(define it in [launch.variables] or pass --set {key}=...)")
+            return variables[key]
+        return _VARIABLE.sub(one, text)
+
+    return ProcessSpec(
+        name=name,
+        command=tuple(substitute(c) for c in command),
+        host=str(raw.get("host", "")),
+        restart=restart,
+        max_restarts=int(numbers["max_restarts"]),
+        restart_window_s=float(numbers["restart_window_s"]),
+        backoff_initial_s=float(numbers["backoff_initial_s"]),
+        backoff_max_s=float(numbers["backoff_max_s"]),
+        stop_timeout_s=float(numbers["stop_timeout_s"]),
+        env={str(k): substitute(str(v)) for k, v in env.items()},
+        after=tuple(after),
+        cwd=substitute(raw["cwd"]) if isinstance(raw.get("cwd"), str) else None,
+    )
+
+
+def start_order(processes: list[ProcessSpec], source: str = "<launch>") -> list[ProcessSpec]:
+    """Processes in an order that honours `after`; a cycle is an error."""
+    by_name = {p.name: p for p in processes}
+    ordered: list[ProcessSpec] = []
+    state: dict[str, str] = {}
+
+    def visit(name: str, chain: tuple[str, ...]) -> None:
+        if state.get(name) == "done":
+            return
+        if state.get(name) == "visiting":
+            raise LaunchError(f"{source}: 'after' forms a cycle: {' -> '.join((*chain, name))}")
+        state[name] = "visiting"
+        for dependency in by_name[name].after:
+            visit(dependency, (*chain, name))
+        state[name] = "done"
+        ordered.append(by_name[name])
+
+    for process in processes:
+        visit(process.name, ())
+    return ordered
+
+
+@dataclass
+class RestartTracker:
+    """When (and whether) to restart one process: exponential backoff within a window."""
+
+    spec: ProcessSpec
+    restarts: list[float] = field(default_factory=list)
+
+    def should_restart(self, exit_code: int, now: float) -> bool:
+        if self.spec.restart is RestartPolicy.NEVER:
+            return False
+        if self.spec.restart is RestartPolicy.ON_FAILURE and exit_code == 0:
+            return False
+        recent = [t for t in self.restarts if now - t < self.spec.restart_window_s]
+        self.restarts = recent
+        return len(recent) < self.spec.max_restarts
+
+    def next_delay(self) -> float:
+        """Backoff before the next restart: initial · 2^(restarts in window), capped."""
+        delay = self.spec.backoff_initial_s * (2 ** len(self.restarts))
+        return min(delay, self.spec.backoff_max_s)
+
+    def record_restart(self, now: float) -> None:
+        self.restarts.append(now)

@@ -1,0 +1,184 @@
+"""Start, watch, restart and stop the processes of a launch description.
+
+Why our own and not supervisord/honcho: a launch here must stop everything on
+one Ctrl-C, prefix each line with the component's name, restart a dying
+component with backoff and a limit, and end the run when a chosen process
+ends (the scorer of a simulated run) with that process's exit status. That is
+a hundred lines over subprocess; supervisord is a daemon with its own config
+language and no "end with this process", honcho does not restart.
+
+Each child runs in its own session (process group), so a stop reaches a
+component's own children too, and only processes this launcher started are
+ever signalled.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import IO
+
+from components.launcher.spec import LaunchSpec, ProcessSpec, RestartTracker
+
+Printer = Callable[[str], None]
+
+
+def _default_printer(line: str) -> None:
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
+@dataclass
+class _Running:
+    spec: ProcessSpec
+    tracker: RestartTracker
+    process: subprocess.Popen[bytes] | None = None
+    restart_at: float | None = None
+    given_up: bool = False
+    exit_codes: list[int] = field(default_factory=list)
+    readers: list[threading.Thread] = field(default_factory=list)
+
+
+class Supervisor:
+    def __init__(self, spec: LaunchSpec, *, until: str | None = None, printer: Printer = _default_printer,
+                 poll_s: float = 0.1) -> None:
+        if until is not None and until not in {p.name for p in spec.processes}:
+            raise ValueError(f"--until {until!r} is not a process of launch {spec.name!r}")
+        self.spec = spec
+        self.until = until
+        self._print = printer
+        self._print_lock = threading.Lock()
+        self._poll_s = poll_s
+        self._stop = threading.Event()
+        self._children = {p.name: _Running(p, RestartTracker(p)) for p in spec.processes}
+        self.width = max(len(p.name) for p in spec.processes)
+
+    # --- output --------------------------------------------------------------------
+
+    def say(self, name: str, text: str) -> None:
+        with self._print_lock:
+            self._print(f"[{name:<{self.width}}] {text}")
+
+    def _pump(self, name: str, stream: IO[bytes]) -> None:
+        for raw in iter(stream.readline, b""):
+            self.say(name, raw.decode(errors="replace").rstrip("\n"))
+        stream.close()
+
+    # --- lifecycle -----------------------------------------------------------------
+
+    def _start(self, child: _Running) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **child.spec.env)
+        try:
+            process = subprocess.Popen(child.spec.command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                       stdin=subprocess.DEVNULL, env=env, cwd=child.spec.cwd,
+                                       start_new_session=True)
+        except OSError as error:
+            self.say("launch", f"{child.spec.name}: cannot start {child.spec.command[0]!r}: {error}")
+            child.process = None
+            child.exit_codes.append(127)
+            self._schedule_restart(child, 127)
+            return
+        child.process = process
+        assert process.stdout is not None
+        reader = threading.Thread(target=self._pump, args=(child.spec.name, process.stdout), daemon=True)
+        reader.start()
+        child.readers = [reader]
+        self.say("launch", f"started {child.spec.name} (pid {process.pid}): {' '.join(child.spec.command)}")
+
+    def _schedule_restart(self, child: _Running, code: int) -> None:
+        now = time.monotonic()
+        if self._stop.is_set():
+            return
+        if child.tracker.should_restart(code, now):
+            delay = child.tracker.next_delay()
+            child.tracker.record_restart(now)
+            child.restart_at = now + delay
+            self.say("launch", f"{child.spec.name} exited with {code}; restarting in {delay:.1f} s "
+                               f"({len(child.tracker.restarts)}/{child.spec.max_restarts} in "
+                               f"{child.spec.restart_window_s:.0f} s)")
+        else:
+            child.given_up = True
+            child.restart_at = None
+            self.say("launch", f"{child.spec.name} exited with {code}; not restarting")
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    def run(self) -> int:
+        """Run until a stop request, the `until` process ends, or every process is down for good."""
+        previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        if threading.current_thread() is threading.main_thread():
+            for s in previous:
+                signal.signal(s, lambda *_: self._stop.set())
+        result = 0
+        try:
+            for child in self._children.values():
+                if self._stop.is_set():
+                    break
+                self._start(child)
+            while not self._stop.wait(self._poll_s):
+                outcome = self._watch()
+                if outcome is not None:
+                    result = outcome
+                    break
+        finally:
+            self._stop_all()
+            if threading.current_thread() is threading.main_thread():
+                for s, handler in previous.items():
+                    signal.signal(s, handler)
+        return result
+
+    def _watch(self) -> int | None:
+        now = time.monotonic()
+        for child in self._children.values():
+            if child.process is not None and (code := child.process.poll()) is not None:
+                for reader in child.readers:
+                    reader.join(timeout=1.0)
+                child.process = None
+                child.exit_codes.append(code)
+                if child.spec.name == self.until:
+                    self.say("launch", f"{child.spec.name} finished with {code}: stopping the launch")
+                    return code
+                self._schedule_restart(child, code)
+            elif child.process is None and child.restart_at is not None and now >= child.restart_at:
+                child.restart_at = None
+                self._start(child)
+        if self.until is None and all(c.given_up for c in self._children.values()):
+            failed = [c.spec.name for c in self._children.values() if c.exit_codes and c.exit_codes[-1] != 0]
+            return 1 if failed else 0
+        return None
+
+    def _stop_all(self) -> None:
+        running = [c for c in reversed(list(self._children.values())) if c.process is not None]
+        for child in running:
+            assert child.process is not None
+            self.say("launch", f"stopping {child.spec.name} (pid {child.process.pid})")
+            _signal_group(child.process, signal.SIGTERM)
+        for child in running:
+            assert child.process is not None
+            try:
+                child.process.wait(timeout=child.spec.stop_timeout_s)
+            except subprocess.TimeoutExpired:
+                self.say("launch", f"{child.spec.name} ignored SIGTERM for {child.spec.stop_timeout_s} s: SIGKILL")
+                _signal_group(child.process, signal.SIGKILL)
+                child.process.wait()
+            for reader in child.readers:
+                reader.join(timeout=1.0)
+            child.exit_codes.append(child.process.returncode)
+            child.process = None
+
+    def exit_codes(self) -> dict[str, list[int]]:
+        return {name: list(child.exit_codes) for name, child in self._children.items()}
+
+
+def _signal_group(process: subprocess.Popen[bytes], signum: int) -> None:
+    try:
+        os.killpg(process.pid, signum)  # its own session: pgid == pid
+    except ProcessLookupError:
+        pass
