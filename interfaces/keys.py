@@ -18,6 +18,8 @@ Who publishes what (one publisher per key; the recorder subscribes to
     controller/cmd_vel     VelocityCommand        controller -> motor driver
     controller/state       ControllerState        controller -> recorder, operator
     motor_driver/wheel_state WheelState           motor driver -> recorder
+    motor_driver/wheel_command WheelCommand       motor driver -> recorder, latency tracing
+                                                  (what was sent on the bus, stamped at the send)
     motor_driver/odometry  Odometry               motor driver -> teaching, recorder
     safety/estop           EmergencyStop          operator -> motor driver
     <component>/status     ComponentStatus        every component, periodically
@@ -68,6 +70,7 @@ ESTIMATOR_CHAINED = Topic("estimator", "chained", m.ChainedState)
 CONTROLLER_CMD_VEL = Topic("controller", "cmd_vel", m.VelocityCommand, Delivery.COMMAND)
 CONTROLLER_STATE = Topic("controller", "state", m.ControllerState)
 DRIVER_WHEEL_STATE = Topic("motor_driver", "wheel_state", m.WheelState)
+DRIVER_WHEEL_COMMAND = Topic("motor_driver", "wheel_command", m.WheelCommand)
 DRIVER_ODOMETRY = Topic("motor_driver", "odometry", m.Odometry)
 SAFETY_ESTOP = Topic("safety", "estop", m.EmergencyStop, Delivery.COMMAND)
 
@@ -82,6 +85,7 @@ ALL_TOPICS: tuple[Topic, ...] = (
     CONTROLLER_CMD_VEL,
     CONTROLLER_STATE,
     DRIVER_WHEEL_STATE,
+    DRIVER_WHEEL_COMMAND,
     DRIVER_ODOMETRY,
     SAFETY_ESTOP,
 )

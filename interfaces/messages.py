@@ -328,6 +328,9 @@ class GroundTruth(_Message, frozen=True):
     z1: Finite
     z2: Finite
     object_visible: bool
+    # Host clock (ns) when this frame was published: maps simulation-time stamps
+    # back to wall time, so latency can be measured under a speed-up factor.
+    wall_stamp_ns: Stamp = 0
 
 
 MESSAGE_TYPES: tuple[type[msgspec.Struct], ...] = (
