@@ -113,3 +113,34 @@ def test_malformed_payload_is_counted_not_fatal() -> None:
             sender.close()
         assert node.counters().get("rejected:controller/cmd_vel", 0) >= 3
         assert received == []
+
+
+def test_components_meet_through_a_router_process() -> None:
+    """Multi-host layout on one machine: `objservo router`, a publisher and a subscriber in client mode."""
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    robot = f"test-{uuid.uuid4().hex[:8]}"
+    router = subprocess.Popen([OBJSERVO, "router", "--listen", endpoint], stdout=subprocess.PIPE, text=True)
+    try:
+        assert router.stdout is not None
+        assert "zenoh router" in router.stdout.readline()
+        talker = _start_talker(robot, "--connect", endpoint)
+        try:
+            echo = subprocess.run([OBJSERVO, "echo", "controller/cmd_vel", "--robot", robot, "--count", "3",
+                                   "--timeout", "20", "--connect", endpoint],
+                                  capture_output=True, text=True, timeout=60)
+            assert echo.returncode == 0, echo.stderr
+            assert len(echo.stdout.splitlines()) == 3
+        finally:
+            assert _terminate(talker)[0] == 0
+    finally:
+        code, _ = _terminate(router)
+    assert code == 0
+
+
+def test_deploy_zenoh_configs_load() -> None:
+    import zenoh
+
+    for path in sorted((REPO / "deploy" / "zenoh").glob("*.json5")):
+        config = zenoh.Config.from_file(str(path))
+        assert json.loads(config.get_json("mode")) in ("peer", "router", "client"), path
