@@ -1,0 +1,67 @@
+"""Parking controllers: the paper's Algorithm 1 (strict and practical) and the baselines.
+
+Pure, typed, no middleware.  The public names are re-exported here lazily, so that
+importing `components.controller.commands` (done by `objservo --help`) stays cheap.
+
+    chained.py          relative pose ↔ chained state (z0, z1, z2), (u0, u1) ↔ (v, ω)
+    kinematics.py       exact unicycle arcs; prediction of the relative pose
+    paper.py            Algorithm 1, a pure function (paper_control)
+    marchand_alamir.py  Marchand & Alamir 2003, reconstruction (reconstruction_control)
+    park_kuipers.py     Park & Kuipers' smooth law, as Nav2's docking server runs it
+    practical.py        PracticalController: Algorithm 1 for a real, noisy, discrete loop
+    adapters.py         pure laws as Controllers (the strict paper mode)
+    paper_cases.py      the paper's simulation study (`objservo paper-cases`)
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "Command": "base",
+    "Controller": "base",
+    "ControllerInputError": "base",
+    "ControllerMode": "base",
+    "VelocityLimits": "base",
+    "STOP": "base",
+    "limit_velocity": "base",
+    "limit_acceleration": "base",
+    "ChainedState": "chained",
+    "ChainedInput": "chained",
+    "chained_state_from_pose": "chained",
+    "pose_from_chained_state": "chained",
+    "command_from_chained_input": "chained",
+    "chained_input_from_command": "chained",
+    "chained_derivative": "chained",
+    "arc_increment": "kinematics",
+    "integrate_unicycle": "kinematics",
+    "predict_relative_pose": "kinematics",
+    "PaperParameters": "paper",
+    "PaperBranch": "paper",
+    "paper_control": "paper",
+    "paper_control_detailed": "paper",
+    "in_gamma": "paper",
+    "lyapunov_v": "paper",
+    "riccati_residual": "paper",
+    "ReconstructionParameters": "marchand_alamir",
+    "reconstruction_control": "marchand_alamir",
+    "ParkKuipersParameters": "park_kuipers",
+    "park_kuipers_command": "park_kuipers",
+    "NavDockingController": "park_kuipers",
+    "PracticalController": "practical",
+    "PracticalParameters": "practical",
+    "PracticalPhase": "practical",
+    "ChainedLawController": "adapters",
+    "strict_paper_controller": "adapters",
+    "reconstruction_controller": "adapters",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{module}"), name)

@@ -1,0 +1,63 @@
+"""`objservo paper-cases`: the paper's simulation study (paper_cases.py)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _configure_paper_cases(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, metavar="DIR", help="where summary.json and the PNG figures go")
+    parser.add_argument("--dt", type=float, default=0.01,
+                        help="control period [s] (default 0.01, continuous-like; 0.0333 for 30 Hz)")
+    parser.add_argument("--noise", action="store_true",
+                        help="add Gaussian pose noise: σ = 2 mm on t_x, t_y and 0.05° on θ (seeded)")
+    parser.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    parser.add_argument("--duration", type=float, default=120.0, help="simulated time per run [s] (default 120)")
+    parser.add_argument("--no-figures", action="store_true", help="write summary.json only")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a Markdown table")
+
+
+def _run_paper_cases(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from components.controller.paper_cases import (
+        PoseNoise,
+        markdown_table,
+        run_metrics,
+        run_study,
+        write_figures,
+        write_summary,
+    )
+
+    if not (args.dt > 0 and args.duration > args.dt):
+        raise SystemExit("paper-cases: need dt > 0 and duration > dt")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    noise = PoseNoise() if args.noise else None
+    runs = run_study(dt=args.dt, duration=args.duration, noise=noise, seed=args.seed)
+    rows = [run_metrics(run) for run in runs]
+    settings = {
+        "dt_s": args.dt,
+        "duration_s": args.duration,
+        "noise": None if noise is None else {"sigma_xy_m": noise.sigma_xy, "sigma_theta_rad": noise.sigma_theta},
+        "seed": args.seed,
+    }
+    write_summary(rows, out / "summary.json", settings)
+    if not args.no_figures:
+        suffix = f" — dt = {args.dt:g} s" + (", pose noise 2 mm / 0.05°" if noise else ", ideal feedback")
+        write_figures(runs, out, suffix)
+    if args.json:
+        print(json.dumps({"settings": settings, "cases": rows}, indent=2))
+    else:
+        print(markdown_table(rows))
+    return 0
+
+
+def register(registry) -> None:  # noqa: ANN001 - components.cli.CommandRegistry
+    registry.add(
+        "paper-cases",
+        "simulate the paper's four parking cases for every controller; write figures and summary.json",
+        _configure_paper_cases,
+        _run_paper_cases,
+    )

@@ -1,0 +1,314 @@
+"""The paper's controller (Algorithm 1, paper.py) made to work in discrete time on noisy poses.
+
+Algorithm 1 is continuous-time. At 10–30 Hz with a noisy pose its exact-zero tests
+never fire, the set Γ shrinks like (κ0 z0)^(2ε) so noise moves the state in and
+out of it, the cube-root branches overshoot when one sample's step is larger than
+the remaining error (a limit cycle), and nothing ever stops (DESIGN.md §2).
+`PracticalController` keeps the paper's structure and gains, and deviates from
+the paper in these ways, each for the reason given:
+
+1. Pose filter.  The measured (θ, t_x, t_y) is blended with a prediction made
+   from the previous estimate and the command actually sent (exact unicycle arc,
+   kinematics.py), with a fixed gain K (`filter_gain`, 0.1): the estimate's
+   noise is σ·√(K/(2−K)), 0.23σ at K = 0.1, without lag for motion the model
+   predicts.  An innovation beyond a gate (8σ, at least 2 cm / 1°) resets the
+   estimate to the measurement (the object was pushed; the model was wrong).
+   The paper feeds the raw estimate to the law.
+2. Noise-aware zeros.  Every "= 0" of Algorithm 1 becomes "within zero_xy /
+   zero_theta", 3σ of the filtered estimate (at least 0.1 mm / 0.005°):
+   z1 = z2 = 0 → |(z1, z2)| ≤ zero_xy;  z0 = z1 = 0 → |z0| ≤ zero_theta and
+   |z1| ≤ zero_xy;  ψ's z2 ≠ 0 → |z2| > zero_xy;  "u0 = 0" → |z1| ≤ zero_xy
+   outside Γ (u0 = −κ1 z1/ψ) or |z0| ≤ zero_theta inside Γ (u0 = −κ0 z0).  The
+   last one also keeps the Riccati branch's P2·z1/u0, whose gain grows like
+   1/z0 in Γ, from amplifying noise.
+3. Hysteresis on Γ.  The state enters Γ when V < δ(κ0 z0)^(2ε), as printed, but
+   leaves it only when V > 4·δ(κ0 z0)^(2ε) + V_noise, V_noise being V of a
+   noise-sized (z1, z2) = (zero_xy, zero_xy).  (The paper switches both ways
+   on the same test.)  The two terminal branches have hysteresis too: the
+   final rotation is entered at |(z1, z2)| ≤ zero_xy and left above goal_xy;
+   the straight drive along the singularity line is entered at |z0| ≤
+   zero_theta, |z1| ≤ zero_xy and left above goal_theta or goal_xy.
+4. Per-sample step limit on the cube-root branches.  Instead of holding
+   −z^(1/3) for a whole period, the command is the rate that takes z exactly to
+   the continuous finite-time solution of ż = −z^(1/3) one period later,
+   z(t+dt) = sign(z)·max(0, |z|^(2/3) − 2dt/3)^(3/2), so |u·dt| ≤ |z| and a
+   sample never overshoots.  It is further capped by the braking curve
+   √(2·½a_max·|z|) so the acceleration limit can always stop it in time.  In the
+   final rotation v = 0 exactly (the paper's v = u1 + z1 u0 is 0 only when z1 =
+   z2 = 0 exactly); on the line ω = 0 exactly (the paper's u0 = −κ0 z0 with z0 = 0).
+5. Goal tolerance and stop.  Within goal_xy (x-y) and goal_theta (heading) the
+   command is zero and the mode is PARKED; it restarts only when the error
+   exceeds restart_factor (2) times the tolerance (the object moved).  Default
+   tolerances are twice the zero thresholds.  The paper's law never stops; it
+   converges.
+6. Limits.  |v| ≤ v_max and |ω| ≤ omega_max by one common factor (the path's
+   curvature is kept, base.limit_velocity), then |Δv| ≤ accel_max·dt and |Δω| ≤
+   alpha_max·dt (base.limit_acceleration).  The paper has velocity bounds only in
+   its cases 3–4 and does not say how it applies them.
+
+`PracticalParameters(strict=True)` gives the strict paper mode instead: Algorithm 1
+evaluated on each raw sample, exactly as printed, with the velocity limits only.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import NamedTuple
+
+from interfaces.frames import RelativePose, wrap_angle
+
+from .adapters import strict_paper_controller
+from .base import (
+    STOP,
+    Command,
+    ControllerMode,
+    VelocityLimits,
+    limit_acceleration,
+    limit_velocity,
+    validate_dt,
+    validate_pose,
+)
+from .chained import ChainedInput, ChainedState, chained_state_from_pose, command_from_chained_input
+from .kinematics import predict_relative_pose
+from .paper import PaperParameters, gamma_bound, guarded_ratio, lyapunov_v, sign_zero_positive
+
+__all__ = ["PracticalController", "PracticalParameters", "PracticalPhase", "PracticalThresholds", "finite_time_rate"]
+
+
+class PracticalPhase(enum.Enum):
+    """What the practical controller is doing; `mode` is the published ControllerMode."""
+
+    IDLE = "idle"
+    APPROACHING = "approaching"  # outside Γ: u0 = −κ1 z1/ψ(z2), towards the singularity line
+    IN_GAMMA = "in_gamma"  # in Γ: u0 = −κ0 z0, Riccati u1
+    ON_LINE = "on_line"  # on the singularity line S_s,c (part of Γ): straight, finite time
+    FINAL_ROTATION = "final_rotation"  # at the goal position: rotate on the spot, finite time
+    PARKED = "parked"
+
+
+_PUBLISHED_MODE = {
+    PracticalPhase.IDLE: ControllerMode.IDLE,
+    PracticalPhase.APPROACHING: ControllerMode.APPROACHING,
+    PracticalPhase.IN_GAMMA: ControllerMode.IN_GAMMA,
+    PracticalPhase.ON_LINE: ControllerMode.IN_GAMMA,
+    PracticalPhase.FINAL_ROTATION: ControllerMode.FINAL_ROTATION,
+    PracticalPhase.PARKED: ControllerMode.PARKED,
+}
+
+
+class PracticalThresholds(NamedTuple):
+    zero_xy: float
+    zero_theta: float
+    goal_xy: float
+    goal_theta: float
+
+
+@dataclass(frozen=True)
+class PracticalParameters:
+    """Tuning of the practical controller (units: m, rad, s).  Defaults suit a pose with
+    σ = 2 mm on t_x, t_y and 0.05° on θ at 10–30 Hz."""
+
+    paper: PaperParameters = field(default_factory=PaperParameters)
+    strict: bool = False
+    v_max: float = 1.0
+    omega_max: float = 1.0
+    accel_max: float = 1.0
+    alpha_max: float = 2.0
+    noise_xy: float = 0.002
+    noise_theta: float = math.radians(0.05)
+    filter_gain: float = 0.1
+    zero_sigmas: float = 3.0
+    min_zero_xy: float = 1e-4
+    min_zero_theta: float = math.radians(0.005)
+    goal_xy: float | None = None  # None: 2·zero_xy
+    goal_theta: float | None = None  # None: 2·zero_theta
+    restart_factor: float = 2.0
+    gamma_exit_factor: float = 4.0
+    gate_sigmas: float = 8.0
+    min_gate_xy: float = 0.02
+    min_gate_theta: float = math.radians(1.0)
+    braking_fraction: float = 0.5
+
+    def __post_init__(self) -> None:
+        positive = (self.v_max, self.omega_max, self.accel_max, self.alpha_max, self.zero_sigmas, self.min_zero_xy,
+                    self.min_zero_theta, self.gamma_exit_factor, self.gate_sigmas, self.min_gate_xy,
+                    self.min_gate_theta)  # fmt: skip
+        if not all(value > 0 for value in positive):
+            raise ValueError(f"limits, thresholds and factors must be positive: {self}")
+        if not (0.0 < self.filter_gain <= 1.0):
+            raise ValueError(f"filter_gain must be in (0, 1], got {self.filter_gain}")
+        if self.noise_xy < 0 or self.noise_theta < 0:
+            raise ValueError("noise levels must be ≥ 0")
+        if not (self.restart_factor >= 1.0 and 0.0 < self.braking_fraction <= 1.0 and self.gamma_exit_factor >= 1.0):
+            raise ValueError("restart_factor and gamma_exit_factor must be ≥ 1, braking_fraction in (0, 1]")
+        t = self.thresholds
+        if t.goal_xy < 1.5 * t.zero_xy or t.goal_theta < 1.5 * t.zero_theta:
+            raise ValueError(
+                f"goal tolerance {t.goal_xy:.2e} m / {math.degrees(t.goal_theta):.3f}° is too tight for the "
+                f"measurement noise: it must be ≥ 1.5× the zero thresholds {t.zero_xy:.2e} m / "
+                f"{math.degrees(t.zero_theta):.3f}° (3σ of the filtered pose)"
+            )
+
+    @cached_property
+    def filtered_noise_factor(self) -> float:
+        """σ of the filtered estimate / σ of a sample, √(K/(2−K)) for white noise."""
+        k = self.filter_gain
+        return math.sqrt(k / (2.0 - k))
+
+    @cached_property
+    def thresholds(self) -> PracticalThresholds:
+        zero_xy = max(self.min_zero_xy, self.zero_sigmas * self.noise_xy * self.filtered_noise_factor)
+        zero_theta = max(self.min_zero_theta, self.zero_sigmas * self.noise_theta * self.filtered_noise_factor)
+        goal_xy = 2.0 * zero_xy if self.goal_xy is None else self.goal_xy
+        goal_theta = 2.0 * zero_theta if self.goal_theta is None else self.goal_theta
+        return PracticalThresholds(zero_xy, zero_theta, goal_xy, goal_theta)
+
+    @property
+    def limits(self) -> VelocityLimits:
+        return VelocityLimits(self.v_max, self.omega_max)
+
+
+def finite_time_rate(z: float, dt: float, rate_cap: float = math.inf) -> float:
+    """The rate that brings z to where ż = −z^(1/3) would have it after dt, |rate| ≤ rate_cap.
+
+    It never overshoots zero: |rate·dt| ≤ |z|.
+    """
+    remaining = abs(z) ** (2.0 / 3.0) - 2.0 * dt / 3.0
+    target = math.copysign(remaining**1.5, z) if remaining > 0.0 else 0.0
+    rate = (target - z) / dt
+    return max(-rate_cap, min(rate_cap, rate))
+
+
+class PracticalController:
+    """Algorithm 1 for a real loop: filtered pose, noise-aware branches, hysteresis, step limits,
+    goal tolerance, velocity and acceleration limits (see the module docstring).
+
+    `step(pose, dt)`: pose = the latest relative pose measurement (frames.py), dt = the
+    time since the previous step (the period the previous command was held).
+    """
+
+    def __init__(self, params: PracticalParameters = PracticalParameters()) -> None:
+        self.params = params
+        self.name = "paper" if params.strict else "paper_practical"
+        self._strict = strict_paper_controller(params.paper, params.limits) if params.strict else None
+        self.reset()
+
+    # --- state -------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        self._estimate: RelativePose | None = None
+        self._previous = STOP
+        self._phase = PracticalPhase.IDLE
+        self.detail = ""
+        if self._strict is not None:
+            self._strict.reset()
+
+    @property
+    def mode(self) -> ControllerMode:
+        if self._strict is not None:
+            return self._strict.mode
+        return _PUBLISHED_MODE[self._phase]
+
+    @property
+    def phase(self) -> PracticalPhase:
+        """The finer mode (it tells the straight drive on the line from the rest of Γ)."""
+        return self._phase
+
+    @property
+    def estimate(self) -> RelativePose | None:
+        """The filtered relative pose the last command was computed from."""
+        return self._estimate
+
+    # --- the loop ----------------------------------------------------------------------
+
+    def step(self, pose: RelativePose, dt: float) -> Command:
+        pose = validate_pose(pose)
+        dt = validate_dt(dt)
+        if self._strict is not None:
+            command = self._strict.step(pose, dt)
+            self.detail = self._strict.detail
+            return command
+        self._estimate = self._filtered(pose, dt)
+        desired = self._desired_command(chained_state_from_pose(self._estimate), dt)
+        command = limit_velocity(desired, self.params.limits)
+        command = limit_acceleration(command, self._previous, dt, self.params.accel_max, self.params.alpha_max)
+        self._previous = command
+        return command
+
+    def _filtered(self, pose: RelativePose, dt: float) -> RelativePose:
+        if self._estimate is None:
+            return pose
+        p = self.params
+        predicted = predict_relative_pose(self._estimate, self._previous, dt)
+        d_theta = wrap_angle(pose.theta - predicted.theta)
+        d_x, d_y = pose.t_x - predicted.t_x, pose.t_y - predicted.t_y
+        gate_xy = max(p.min_gate_xy, p.gate_sigmas * p.noise_xy)
+        gate_theta = max(p.min_gate_theta, p.gate_sigmas * p.noise_theta)
+        if abs(d_theta) > gate_theta or math.hypot(d_x, d_y) > gate_xy:
+            return pose
+        k = p.filter_gain
+        return RelativePose(
+            wrap_angle(predicted.theta + k * d_theta), predicted.t_x + k * d_x, predicted.t_y + k * d_y
+        )
+
+    def _desired_command(self, state: ChainedState, dt: float) -> Command:
+        p, t = self.params, self.params.thresholds
+        z0, z1, z2 = state
+        position = math.hypot(z1, z2)
+        phase = self._phase
+
+        if phase is PracticalPhase.PARKED and (
+            position <= p.restart_factor * t.goal_xy and abs(z0) <= p.restart_factor * t.goal_theta
+        ):
+            return STOP
+        if position <= t.goal_xy and abs(z0) <= t.goal_theta:
+            return self._enter(PracticalPhase.PARKED, STOP)
+
+        if position <= t.zero_xy or (phase is PracticalPhase.FINAL_ROTATION and position <= t.goal_xy):
+            cap = min(p.omega_max, math.sqrt(2.0 * p.braking_fraction * p.alpha_max * abs(z0)))
+            u0 = finite_time_rate(z0, dt, cap)
+            return self._enter(PracticalPhase.FINAL_ROTATION, Command(0.0, -u0))
+
+        on_line = abs(z0) <= t.zero_theta and abs(z1) <= t.zero_xy
+        stays_on_line = phase is PracticalPhase.ON_LINE and abs(z0) <= t.goal_theta and abs(z1) <= t.goal_xy
+        if on_line or stays_on_line:
+            cap = min(p.v_max, math.sqrt(2.0 * p.braking_fraction * p.accel_max * abs(z2)))
+            u1 = finite_time_rate(z2, dt, cap)
+            return self._enter(PracticalPhase.ON_LINE, Command(u1, 0.0))
+
+        return self._paper_law(state)
+
+    def _paper_law(self, state: ChainedState) -> Command:
+        """Algorithm 1's Γ / outside-Γ branches with noise-aware zeros and Γ hysteresis."""
+        p, t = self.params, self.params.thresholds
+        paper, gains = p.paper, p.paper.gains
+        z0, z1, z2 = state
+        v = lyapunov_v(state, paper.kappa0, gains)
+        bound = gamma_bound(z0, paper.kappa0, paper.epsilon, paper.delta)
+        if self._phase is PracticalPhase.IN_GAMMA:
+            noise_v = t.zero_xy**2 * (gains.P1 + 2.0 * abs(gains.P2 * paper.kappa0 * z0) + gains.P3 * (paper.kappa0 * z0) ** 2)
+            inside = v <= p.gamma_exit_factor * bound + noise_v
+        else:
+            inside = v < bound
+
+        if inside:
+            u0 = -paper.kappa0 * z0
+            u0_is_zero = abs(z0) <= t.zero_theta
+        else:
+            psi = z2 if abs(z2) > t.zero_xy else sign_zero_positive(z0 * z1)
+            u0 = -gains.kappa1 * guarded_ratio(z1, psi)
+            u0_is_zero = abs(z1) <= t.zero_xy
+        if u0_is_zero or u0 == 0.0:
+            u1 = -paper.kappa2 * z2
+        else:
+            u1 = -gains.P2 * guarded_ratio(z1, u0) - gains.P3 * z2
+        phase = PracticalPhase.IN_GAMMA if inside else PracticalPhase.APPROACHING
+        return self._enter(phase, command_from_chained_input(state, ChainedInput(u0, u1)))
+
+    def _enter(self, phase: PracticalPhase, command: Command) -> Command:
+        self._phase = phase
+        self.detail = phase.value
+        return command
