@@ -1,0 +1,461 @@
+"""Numba kernels for the per-frame path: the closed form, the refinement and the RANSAC loop.
+
+The same algorithms as closed_form.py, refine.py and robust.py, written as
+scalar loops that numba compiles: at N = 50 the numpy versions spend their
+time in per-call overhead of small arrays (hundreds of µs), these in
+arithmetic (a few µs).  The numpy modules stay the reference: the tests check
+that both give the same results to rounding, and `estimate_pose(...,
+backend="numpy")` uses them.  Without numba installed, AVAILABLE is False and
+`estimate_pose` falls back to numpy.
+
+Compiled code is cached on disk (numba's cache=True) so only the first run
+on a machine pays the compilation (a few seconds).
+"""
+
+from __future__ import annotations
+
+import cmath
+import math
+
+import numpy as np
+import numpy.typing as npt
+
+from components.estimator import closed_form as _cf
+from components.estimator.errors import EstimationError, Reason
+from components.estimator.refine import RefinedPose, ReprojectionModel
+from components.estimator.robust import SAMPLE_SIZE, Consensus, draw_samples
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    numba = None
+
+AVAILABLE = numba is not None
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+_TRACE_FLOOR = _cf.WELL_POSED_RELATIVE_TRACE
+_AMBIGUITY_COST = _cf.AMBIGUITY_RELATIVE_COST
+_AMBIGUITY_SEPARATION = _cf.AMBIGUITY_MIN_SEPARATION
+_MIN_DEPTH = 1e-6
+_RELATIVE_TOLERANCE = 1e-6
+_ABSOLUTE_TOLERANCE_PX2 = 1e-18
+
+# Status codes of the kernels.
+_OK = 0
+_DEGENERATE = 1
+_BEHIND_CAMERA = 2
+_SINGULAR = 3
+
+
+def _jit(function):  # noqa: ANN001, ANN202
+    if numba is None:
+        return function
+    return numba.njit(cache=True, nogil=True)(function)
+
+
+@_jit
+def _cubic_root_largest(a2: complex, a1: complex, a0: complex) -> complex:
+    shift = a2 / 3.0
+    p = a1 - a2 * shift
+    q = 2.0 * shift**3 - shift * a1 + a0
+    disc = cmath.sqrt(q * q / 4.0 + p**3 / 27.0)
+    u3 = -q / 2.0 + disc
+    other = -q / 2.0 - disc
+    if abs(other) > abs(u3):
+        u3 = other
+    if u3 == 0.0:
+        return -shift
+    u = u3 ** (1.0 / 3.0)
+    omega = cmath.exp(2j * math.pi / 3.0)
+    best = 0j
+    best_abs = -1.0
+    uk = u
+    for _ in range(3):
+        root = uk - p / (3.0 * uk) - shift
+        if abs(root) > best_abs:
+            best_abs = abs(root)
+            best = root
+        uk = uk * omega
+    return best
+
+
+@_jit
+def _quartic_real_parts(c1: float, c2: float, c3: float, c4: float, out: FloatArray) -> None:
+    """Real parts of the roots of λ⁴ + 2c₁λ³ + c₂λ² + 2c₃λ + c₄ (paper eq. (lambda)), Newton-polished."""
+    a3, a2, a1, a0 = 2.0 * c1, c2, 2.0 * c3, c4
+    shift = a3 / 4.0
+    p = a2 - 6.0 * shift**2
+    q = a1 - 2.0 * a2 * shift + 8.0 * shift**3
+    r = a0 - a1 * shift + a2 * shift**2 - 3.0 * shift**4
+    m = _cubic_root_largest(complex(p), complex(p * p / 4.0 - r), complex(-q * q / 8.0))
+    s = cmath.sqrt(2.0 * m)
+    q_over_s = q / s if s != 0.0 else 0j
+    d_minus = cmath.sqrt(-2.0 * m - 2.0 * p - 2.0 * q_over_s)
+    d_plus = cmath.sqrt(-2.0 * m - 2.0 * p + 2.0 * q_over_s)
+    out[0] = ((s + d_minus) / 2.0).real - shift
+    out[1] = ((s - d_minus) / 2.0).real - shift
+    out[2] = ((-s + d_plus) / 2.0).real - shift
+    out[3] = ((-s - d_plus) / 2.0).real - shift
+    for k in range(4):
+        lam = out[k]
+        for _ in range(2):
+            value = (((lam + 2.0 * c1) * lam + c2) * lam + 2.0 * c3) * lam + c4
+            slope = ((4.0 * lam + 6.0 * c1) * lam + 2.0 * c2) * lam + 2.0 * c3
+            if abs(slope) > 1e-300:
+                lam = lam - value / slope
+        out[k] = lam
+
+
+@_jit
+def _rotation(a1: float, a2: float, a3: float, b1: float, b2: float, rounding_scale: float):  # noqa: ANN202
+    """(ok, sinθ, cosθ): closed_form.rotation_from_sums for one set of sums."""
+    scale = a1 + a3
+    if not scale > _TRACE_FLOOR * rounding_scale:
+        return False, 0.0, 1.0
+    a1, a2, a3, b1, b2 = a1 / scale, a2 / scale, a3 / scale, b1 / scale, b2 / scale
+    trace = a1 + a3
+    det = a1 * a3 - a2 * a2
+    c1 = trace
+    c2 = trace * trace - b1 * b1 - b2 * b2 + 2.0 * det
+    c3 = trace * det + 2.0 * a2 * b1 * b2 - a3 * b1 * b1 - a1 * b2 * b2
+    c4 = det * det - (a3 * b1 - a2 * b2) ** 2 - (a1 * b2 - a2 * b1) ** 2
+    lam = np.empty(4)
+    _quartic_real_parts(c1, c2, c3, c4, lam)
+    sins = np.empty(6)
+    coss = np.empty(6)
+    for k in range(4):
+        denominator = (a1 + lam[k]) * (a3 + lam[k]) - a2 * a2
+        if denominator == 0.0:
+            denominator = 2.2250738585072014e-308
+        sins[k] = ((a3 + lam[k]) * b1 - a2 * b2) / denominator
+        coss[k] = ((a1 + lam[k]) * b2 - a2 * b1) / denominator
+    # Hard-case candidates (closed_form._hard_case_candidates).
+    radius = math.hypot(0.5 * (a1 - a3), a2)
+    gap = max(2.0 * radius, 2.2250738585072014e-308)
+    angle = 0.5 * math.atan2(2.0 * a2, a1 - a3)
+    e2s, e2c = math.cos(angle), math.sin(angle)
+    e1s, e1c = -math.sin(angle), math.cos(angle)
+    along = min(max((e2s * b1 + e2c * b2) / gap, -1.0), 1.0)
+    tau = math.sqrt(1.0 - along * along)
+    sins[4], coss[4] = along * e2s + tau * e1s, along * e2c + tau * e1c
+    sins[5], coss[5] = along * e2s - tau * e1s, along * e2c - tau * e1c
+    costs = np.empty(6)
+    best = -1
+    best_cost = math.inf
+    for k in range(6):
+        norm = math.hypot(sins[k], coss[k])
+        if norm > 0.0:
+            sins[k] /= norm
+            coss[k] /= norm
+        s, c = sins[k], coss[k]
+        cost = a1 * s * s + 2.0 * a2 * s * c + a3 * c * c - 2.0 * (b1 * s + b2 * c)
+        if not math.isfinite(cost):
+            cost = math.inf
+        costs[k] = cost
+        if cost < best_cost:
+            best_cost = cost
+            best = k
+    if best < 0:
+        return False, 0.0, 1.0
+    for k in range(6):
+        separation = math.hypot(sins[k] - sins[best], coss[k] - coss[best])
+        if separation > _AMBIGUITY_SEPARATION and costs[k] <= best_cost + _AMBIGUITY_COST:
+            return False, sins[best], coss[best]
+    return True, sins[best], coss[best]
+
+
+@_jit
+def _closed_form(xs: FloatArray, ys: FloatArray, depth: FloatArray, x: FloatArray, y: FloatArray, idx: npt.NDArray[np.int64]):  # noqa: ANN202
+    """(ok, θ, t_x, t_y): the paper's closed form on the points idx (closed_form.py, O(N) sums)."""
+    s = np.zeros((4, 4))
+    for i in idx:
+        r = ys[i] / y[i]
+        phi0, phi1, phi2, phi3 = 1.0, r, xs[i], r * x[i]
+        s[0, 0] += phi0 * phi0
+        s[0, 1] += phi0 * phi1
+        s[0, 2] += phi0 * phi2
+        s[0, 3] += phi0 * phi3
+        s[1, 1] += phi1 * phi1
+        s[1, 2] += phi1 * phi2
+        s[1, 3] += phi1 * phi3
+        s[2, 2] += phi2 * phi2
+        s[2, 3] += phi2 * phi3
+        s[3, 3] += phi3 * phi3
+    for row in range(4):
+        for col in range(row):
+            s[row, col] = s[col, row]
+    # ⟨M, S·M'·S⟩ with the sparse forms A, B, C of closed_form.py (φ = 1, r, x*, r·x).
+    # S·A·S and S·B·S, using A = e1e0ᵀ + e3e2ᵀ − e0e1ᵀ − e2e3ᵀ, B = e1e2ᵀ − e3e0ᵀ − e2e1ᵀ + e0e3ᵀ.
+    sas = np.empty((4, 4))
+    sbs = np.empty((4, 4))
+    for k in range(4):
+        for l in range(4):
+            sas[k, l] = s[k, 1] * s[0, l] + s[k, 3] * s[2, l] - s[k, 0] * s[1, l] - s[k, 2] * s[3, l]
+            sbs[k, l] = s[k, 1] * s[2, l] - s[k, 3] * s[0, l] - s[k, 2] * s[1, l] + s[k, 0] * s[3, l]
+    # ⟨A, M⟩ = M10 + M32 − M01 − M23;  ⟨B, M⟩ = M12 − M30 − M21 + M03;  ⟨C, M⟩ = M31 − M13 + M20 − M02.
+    a1 = sas[1, 0] + sas[3, 2] - sas[0, 1] - sas[2, 3]
+    a2 = sbs[1, 0] + sbs[3, 2] - sbs[0, 1] - sbs[2, 3]
+    a3 = sbs[1, 2] - sbs[3, 0] - sbs[2, 1] + sbs[0, 3]
+    b1 = -(sas[3, 1] - sas[1, 3] + sas[2, 0] - sas[0, 2])
+    b2 = -(sbs[3, 1] - sbs[1, 3] + sbs[2, 0] - sbs[0, 2])
+    trace = s[0, 0] + s[1, 1] + s[2, 2] + s[3, 3]
+    ok, sin_t, cos_t = _rotation(a1, a2, a3, b1, b2, trace * trace)
+    if not ok:
+        return False, 0.0, 0.0, 0.0
+    # Paper's (t_x, t_y) least squares on d_i, e_i.
+    n = idx.shape[0]
+    sum_x = 0.0
+    sum_e = 0.0
+    sum_dxe = 0.0
+    sum_1xx = 0.0
+    for i in idx:
+        d = depth[i] * (ys[i] / y[i] - (cos_t - xs[i] * sin_t))
+        e = depth[i] * ((x[i] - xs[i]) * cos_t - (x[i] * xs[i] + 1.0) * sin_t)
+        sum_x += x[i]
+        sum_e += e
+        sum_dxe += d - x[i] * e
+        sum_1xx += 1.0 + x[i] * x[i]
+    t_x = (n * sum_dxe + sum_x * sum_e) / (n * sum_1xx - sum_x * sum_x)
+    t_y = (sum_x * t_x + sum_e) / n
+    theta = math.atan2(sin_t, cos_t)
+    if not (math.isfinite(theta) and math.isfinite(t_x) and math.isfinite(t_y)):
+        return False, 0.0, 0.0, 0.0
+    return True, theta, t_x, t_y
+
+
+@_jit
+def _normal_equations(
+    points_ref: FloatArray, observed: FloatArray, weights: FloatArray, mask: npt.NDArray[np.bool_],
+    theta: float, t_x: float, t_y: float, h: FloatArray, g: FloatArray,
+) -> float:
+    """Fills H = JᵀWJ and g = JᵀWe (refine.normal_equations); returns the cost, +inf if a point is behind."""
+    c, s = math.cos(theta), math.sin(theta)
+    for k in range(3):
+        g[k] = 0.0
+        for l in range(3):
+            h[k, l] = 0.0
+    cost = 0.0
+    shared = weights.shape[0] == 1
+    for i in range(points_ref.shape[0]):
+        if not mask[i]:
+            continue
+        px, py, pz = points_ref[i, 0], points_ref[i, 1], points_ref[i, 2]
+        depth = c * px - s * py + t_x
+        if not depth > _MIN_DEPTH:
+            return math.inf
+        w = 1.0 / depth
+        x = (s * px + c * py + t_y) * w
+        y = pz * w
+        ex = x - observed[i, 0]
+        ey = y - observed[i, 1]
+        shifted = x - t_y * w
+        jx0 = 1.0 + x * shifted - t_x * w
+        jx1 = -x * w
+        jx2 = w
+        jy0 = y * shifted
+        jy1 = -y * w
+        row = 0 if shared else i
+        w11, w12, w22 = weights[row, 0], weights[row, 1], weights[row, 2]
+        # W·[jx; jy] per column, then accumulate [jx; jy]ᵀ·W·[jx; jy].
+        u0, v0 = w11 * jx0 + w12 * jy0, w12 * jx0 + w22 * jy0
+        u1, v1 = w11 * jx1 + w12 * jy1, w12 * jx1 + w22 * jy1
+        u2, v2 = w11 * jx2, w12 * jx2
+        ue, ve = w11 * ex + w12 * ey, w12 * ex + w22 * ey
+        h[0, 0] += jx0 * u0 + jy0 * v0
+        h[0, 1] += jx0 * u1 + jy0 * v1
+        h[0, 2] += jx0 * u2 + jy0 * v2
+        h[1, 1] += jx1 * u1 + jy1 * v1
+        h[1, 2] += jx1 * u2 + jy1 * v2
+        h[2, 2] += jx2 * u2
+        g[0] += jx0 * ue + jy0 * ve
+        g[1] += jx1 * ue + jy1 * ve
+        g[2] += jx2 * ue
+        cost += ex * ue + ey * ve
+    h[1, 0] = h[0, 1]
+    h[2, 0] = h[0, 2]
+    h[2, 1] = h[1, 2]
+    return cost
+
+
+@_jit
+def _solve3(h: FloatArray, damping: float, b0: float, b1: float, b2: float):  # noqa: ANN202
+    """(ok, x) with (H + damping·diag(H))·x = b, by the adjugate (refine.solve_symmetric3)."""
+    h00 = h[0, 0] * (1.0 + damping)
+    h11 = h[1, 1] * (1.0 + damping)
+    h22 = h[2, 2] * (1.0 + damping)
+    h01, h02, h12 = h[0, 1], h[0, 2], h[1, 2]
+    c00 = h11 * h22 - h12 * h12
+    c01 = h02 * h12 - h01 * h22
+    c02 = h01 * h12 - h02 * h11
+    det = h00 * c00 + h01 * c01 + h02 * c02
+    if not (det > 1e-300 and math.isfinite(det)):
+        return False, 0.0, 0.0, 0.0
+    c11 = h00 * h22 - h02 * h02
+    c12 = h01 * h02 - h00 * h12
+    c22 = h00 * h11 - h01 * h01
+    return (
+        True,
+        (c00 * b0 + c01 * b1 + c02 * b2) / det,
+        (c01 * b0 + c11 * b1 + c12 * b2) / det,
+        (c02 * b0 + c12 * b1 + c22 * b2) / det,
+    )
+
+
+@_jit
+def _refine(
+    points_ref: FloatArray, observed: FloatArray, weights: FloatArray, mask: npt.NDArray[np.bool_],
+    theta: float, t_x: float, t_y: float, max_iterations: int, h_out: FloatArray,
+):  # noqa: ANN202
+    """(status, θ, t_x, t_y, cost, iterations, converged): refine.refine_pose, H left in h_out."""
+    g = np.empty(3)
+    h_trial = np.empty((3, 3))
+    g_trial = np.empty(3)
+    cost = _normal_equations(points_ref, observed, weights, mask, theta, t_x, t_y, h_out, g)
+    if not math.isfinite(cost):
+        return _BEHIND_CAMERA, theta, t_x, t_y, cost, 1, False
+    damping = 0.0
+    iterations = 1
+    converged = False
+    while True:
+        ok, d0, d1, d2 = _solve3(h_out, damping, -g[0], -g[1], -g[2])
+        if not ok:
+            return _SINGULAR, theta, t_x, t_y, cost, iterations, False
+        predicted_decrease = -(g[0] * d0 + g[1] * d1 + g[2] * d2)
+        if damping == 0.0 and predicted_decrease <= _RELATIVE_TOLERANCE * cost + _ABSOLUTE_TOLERANCE_PX2:
+            converged = True
+            break
+        if iterations >= max_iterations:
+            break
+        cost_trial = _normal_equations(
+            points_ref, observed, weights, mask, theta + d0, t_x + d1, t_y + d2, h_trial, g_trial
+        )
+        iterations += 1
+        if cost_trial <= cost:
+            theta, t_x, t_y, cost = theta + d0, t_x + d1, t_y + d2, cost_trial
+            h_out[:, :] = h_trial
+            g[:] = g_trial
+            damping = 0.0 if damping <= 1e-3 else damping / 10.0
+        else:
+            damping = 1e-3 if damping == 0.0 else damping * 10.0
+    return _OK, theta, t_x, t_y, cost, iterations, converged
+
+
+@_jit
+def _squared_errors(
+    points_ref: FloatArray, observed: FloatArray, weights: FloatArray, theta: float, t_x: float, t_y: float,
+    out: FloatArray,
+) -> None:
+    c, s = math.cos(theta), math.sin(theta)
+    shared = weights.shape[0] == 1
+    for i in range(points_ref.shape[0]):
+        px, py, pz = points_ref[i, 0], points_ref[i, 1], points_ref[i, 2]
+        depth = c * px - s * py + t_x
+        if not depth > _MIN_DEPTH:
+            out[i] = math.inf
+            continue
+        w = 1.0 / depth
+        ex = (s * px + c * py + t_y) * w - observed[i, 0]
+        ey = pz * w - observed[i, 1]
+        row = 0 if shared else i
+        out[i] = weights[row, 0] * ex * ex + 2.0 * weights[row, 1] * ex * ey + weights[row, 2] * ey * ey
+
+
+@_jit
+def _consensus(
+    points_ref: FloatArray, observed: FloatArray, weights: FloatArray,
+    xs: FloatArray, ys: FloatArray, depth: FloatArray, x: FloatArray, y: FloatArray,
+    samples: npt.NDArray[np.int64], tau2: float, log_failure: float, inliers_out: npt.NDArray[np.bool_],
+):  # noqa: ANN202
+    """(found, θ, t_x, t_y, tried, needed): robust.find_consensus with the samples given in order."""
+    n = points_ref.shape[0]
+    best_score = math.inf
+    best_theta, best_tx, best_ty = 0.0, 0.0, 0.0
+    found = False
+    needed = float(samples.shape[0])
+    errors = np.empty(n)
+    tried = 0
+    for k in range(samples.shape[0]):
+        if tried >= needed:
+            break
+        tried += 1
+        ok, theta, t_x, t_y = _closed_form(xs, ys, depth, x, y, samples[k])
+        if not ok:
+            continue
+        _squared_errors(points_ref, observed, weights, theta, t_x, t_y, errors)
+        score = 0.0
+        for i in range(n):
+            score += min(errors[i], tau2)
+        if score < best_score:
+            best_score = score
+            best_theta, best_tx, best_ty = theta, t_x, t_y
+            found = True
+            count = 0
+            for i in range(n):
+                inliers_out[i] = errors[i] < tau2
+                count += inliers_out[i]
+            good = (count / n) ** 3
+            if good >= 1.0:
+                needed = 1.0
+            elif good > 0.0:
+                needed = log_failure / math.log(1.0 - good)
+            else:
+                needed = math.inf
+    return found, best_theta, best_tx, best_ty, tried, needed
+
+
+def closed_form(reference, x_cur: FloatArray, y_cur: FloatArray, mask: BoolArray) -> tuple[float, float, float]:  # noqa: ANN001
+    """closed_form.closed_form_pose on the points in `mask`; raises EstimationError as it does."""
+    idx = np.flatnonzero(mask)
+    if len(idx) < _cf.MIN_POINTS:
+        raise EstimationError(Reason.TOO_FEW_POINTS, f"the closed form needs {_cf.MIN_POINTS} points, got {len(idx)}")
+    ok, theta, t_x, t_y = _closed_form(reference.x, reference.y, reference.depth, x_cur, y_cur, idx)
+    if not ok:
+        raise EstimationError(Reason.DEGENERATE_GEOMETRY, "the pair constraints do not determine θ (two equally good solutions)")
+    return theta, t_x, t_y
+
+
+def refine(
+    model: ReprojectionModel, theta: float, t_x: float, t_y: float, mask: BoolArray | None, max_iterations: int
+) -> RefinedPose:
+    """refine.refine_pose with its default tolerances."""
+    if mask is None:
+        mask = np.ones(model.n, dtype=bool)
+    h = np.empty((3, 3))
+    status, theta, t_x, t_y, cost, iterations, converged = _refine(
+        model.points_ref, model.observed, model.weights, mask, float(theta), float(t_x), float(t_y), int(max_iterations), h
+    )
+    if status == _BEHIND_CAMERA:
+        raise EstimationError(Reason.DEGENERATE_GEOMETRY, "the starting pose puts points at or behind the camera")
+    if status == _SINGULAR:
+        raise EstimationError(Reason.DEGENERATE_GEOMETRY, "the Fisher information is singular: the pose is not determined")
+    return RefinedPose(theta, t_x, t_y, h, cost, int(np.count_nonzero(mask)), iterations, converged)
+
+
+def find_consensus(
+    model: ReprojectionModel,
+    reference,  # noqa: ANN001 - api.ReferencePoints (not imported: api imports this module)
+    x_cur: FloatArray,
+    y_cur: FloatArray,
+    sample_pool: npt.NDArray[np.int64],
+    *,
+    threshold_px: float,
+    confidence: float,
+    max_hypotheses: int,
+    rng: np.random.Generator,
+) -> Consensus:
+    """robust.find_consensus: the same samples from the same Generator, the same choice."""
+    if len(sample_pool) < SAMPLE_SIZE:
+        raise EstimationError(
+            Reason.TOO_FEW_POINTS, f"{len(sample_pool)} points usable by the closed form; RANSAC samples {SAMPLE_SIZE}"
+        )
+    samples = draw_samples(rng, sample_pool, max_hypotheses)
+    inliers = np.zeros(model.n, dtype=bool)
+    found, theta, t_x, t_y, tried, needed = _consensus(
+        model.points_ref, model.observed, model.weights, reference.x, reference.y, reference.depth, x_cur, y_cur,
+        samples, threshold_px * threshold_px, math.log(1.0 - confidence), inliers,
+    )
+    if not found or np.count_nonzero(inliers) < SAMPLE_SIZE:
+        raise EstimationError(Reason.NO_CONSENSUS, f"no pose fits {SAMPLE_SIZE} or more points within {threshold_px} px")
+    return Consensus(theta, t_x, t_y, inliers, int(tried), bool(tried >= needed))

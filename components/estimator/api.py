@@ -1,0 +1,377 @@
+"""The estimator's public API: reference points + current image points → (θ, t_x, t_y), covariance, inliers.
+
+Example (a camera 0.3 m behind and 0.1 m left of its goal pose, turned 0.05 rad):
+    >>> import numpy as np
+    >>> from components.estimator import PinholeCamera, ReferencePoints, estimate_pose, project_points
+    >>> from interfaces.frames import rotation_about_camera_z
+    >>> camera = PinholeCamera(fx=600.0, fy=600.0, cx=320.0, cy=240.0)
+    >>> rng = np.random.default_rng(1)
+    >>> p_ref = np.column_stack((rng.uniform(2, 6, 40), rng.uniform(-1, 1, 40), rng.uniform(-0.6, 0.6, 40)))
+    >>> reference = ReferencePoints.from_points(p_ref)            # stored off line, goal camera frame
+    >>> p_cur = p_ref @ rotation_about_camera_z(0.05).T + [0.3, 0.1, 0.0]
+    >>> estimate = estimate_pose(reference, project_points(camera, p_cur), camera)
+    >>> [round(v, 9) for v in (estimate.theta, estimate.t_x, estimate.t_y)]
+    [0.05, 0.3, 0.1]
+    >>> estimate.n_inliers, estimate.status
+    (40, <Status.OK: 0>)
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from components.estimator import closed_form
+from components.estimator.camera_model import PinholeCamera, normalize_pixels
+from components.estimator.errors import EstimationError, Reason, Status
+from components.estimator.refine import (
+    DEGENERATE_NORMALIZED_DET,
+    RefinedPose,
+    ReprojectionModel,
+    inverse_symmetric3,
+    make_reprojection_model,
+    normalized_determinant,
+    refine_pose,
+    squared_errors_px,
+)
+from components.estimator.robust import SAMPLE_SIZE, find_consensus
+from interfaces.frames import RelativePose
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+Method = Literal["robust", "refined", "closed_form"]
+Backend = Literal["auto", "numpy", "numba"]
+
+WEAKLY_DETERMINED_NORMALIZED_DET = 1e-6
+
+
+def _readonly(array: npt.ArrayLike) -> FloatArray:
+    out = np.array(array, dtype=float)
+    out.flags.writeable = False
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class ReferencePoints:
+    """The object's feature points in the goal camera frame F*, stored off line.
+
+    x, y: normalised coordinates (x*, y*) = (Y*/X*, Z*/X*), paper eq. (xiyi2d);
+    depth: X*, along the optical axis (metres, > 0).
+    """
+
+    x: FloatArray
+    y: FloatArray
+    depth: FloatArray
+    points: FloatArray = field(init=False, repr=False)  # P* = X*·(1, x*, y*), (N, 3)
+
+    def __post_init__(self) -> None:
+        x, y, depth = (np.asarray(v, dtype=float) for v in (self.x, self.y, self.depth))
+        if x.ndim != 1 or x.shape != y.shape or x.shape != depth.shape:
+            raise EstimationError(
+                Reason.SHAPE_MISMATCH, f"x*, y*, X* must be 1-D of one length, got {x.shape}, {y.shape}, {depth.shape}"
+            )
+        if not (np.isfinite(x).all() and np.isfinite(y).all() and np.isfinite(depth).all()):
+            raise EstimationError(Reason.NON_FINITE, "reference points contain NaN or inf")
+        if (depth <= 0.0).any():
+            raise EstimationError(Reason.BAD_DEPTH, f"{int((depth <= 0).sum())} reference depth(s) X* ≤ 0")
+        object.__setattr__(self, "x", _readonly(x))
+        object.__setattr__(self, "y", _readonly(y))
+        object.__setattr__(self, "depth", _readonly(depth))
+        object.__setattr__(self, "points", _readonly(depth[:, None] * np.column_stack((np.ones_like(x), x, y))))
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    @classmethod
+    def from_points(cls, points: npt.ArrayLike) -> "ReferencePoints":
+        """From 3-D points (N, 3) in the goal camera frame (X forward, Y right, Z down)."""
+        p = np.asarray(points, dtype=float)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise EstimationError(Reason.SHAPE_MISMATCH, f"points must be (N, 3), got {p.shape}")
+        if not np.isfinite(p).all():
+            raise EstimationError(Reason.NON_FINITE, "reference points contain NaN or inf")
+        if (p[:, 0] <= 0.0).any():
+            raise EstimationError(Reason.BAD_DEPTH, "reference points must lie in front of the camera (X* > 0)")
+        return cls(p[:, 1] / p[:, 0], p[:, 2] / p[:, 0], p[:, 0])
+
+    @classmethod
+    def from_pixels(cls, camera: PinholeCamera, uv: npt.ArrayLike, depth: npt.ArrayLike) -> "ReferencePoints":
+        """From pixels (N, 2) of the reference image and their depths X* (N,)."""
+        xy = normalize_pixels(camera, uv)
+        return cls(xy[:, 0], xy[:, 1], np.asarray(depth, dtype=float))
+
+
+@dataclass(frozen=True, eq=False)
+class PoseEstimate:
+    """(θ, t_x, t_y) with P = R(θ)·P* + T (paper eq. (eqeq1)), and how well it is known.
+
+    covariance: 3×3 over (θ [rad], t_x [m], t_y [m]), σ²·(JᵀWJ)⁻¹ for the
+    refined methods; for "closed_form", the closed form's own first-order
+    covariance (propagated by finite differences); None if not requested.
+    inliers: boolean mask over the input points (all True unless robust).
+    rms_reprojection_px: over the inliers, at the returned pose.
+    iterations: refinement evaluations (0 for closed_form); hypotheses: RANSAC samples solved.
+    """
+
+    theta: float
+    t_x: float
+    t_y: float
+    covariance: FloatArray | None
+    inliers: BoolArray
+    rms_reprojection_px: float
+    iterations: int
+    hypotheses: int
+    status: Status
+    method: str
+
+    @property
+    def pose(self) -> RelativePose:
+        return RelativePose(self.theta, self.t_x, self.t_y)
+
+    @property
+    def inlier_indices(self) -> npt.NDArray[np.int64]:
+        return np.flatnonzero(self.inliers)
+
+    @property
+    def n_inliers(self) -> int:
+        return int(np.count_nonzero(self.inliers))
+
+
+def _backend_module(backend: Backend):  # noqa: ANN202 - returns a module
+    if backend == "numpy":
+        return None
+    try:
+        from components.estimator import accelerated
+    except ImportError:
+        if backend == "numba":
+            raise
+        return None
+    if backend == "auto" and os.environ.get("OBJSERVO_ESTIMATOR_BACKEND", "") == "numpy":
+        return None
+    return accelerated if accelerated.AVAILABLE or backend == "numba" else None
+
+
+def _observed_normalized(current: npt.ArrayLike, camera: PinholeCamera, units: str, n: int) -> FloatArray:
+    xy = np.asarray(current, dtype=float)
+    if xy.ndim != 2 or xy.shape[1] != 2 or xy.shape[0] != n:
+        raise EstimationError(Reason.SHAPE_MISMATCH, f"current points must be ({n}, 2) to match the reference, got {xy.shape}")
+    if not np.isfinite(xy).all():
+        raise EstimationError(Reason.NON_FINITE, "current points contain NaN or inf")
+    if units == "px":
+        return normalize_pixels(camera, xy)
+    if units == "normalized":
+        return xy
+    raise ValueError(f"units must be 'px' or 'normalized', got {units!r}")
+
+
+def closed_form_usable(reference: ReferencePoints, observed: FloatArray, camera: PinholeCamera, min_height_px: float) -> BoolArray:
+    """Points the closed form may use: y and y* at least `min_height_px` from the horizon row, same sign.
+
+    r = y*/y = X/X* must be finite and positive; near y = 0 (the camera's
+    height) pixel noise makes it arbitrary.
+    """
+    limit = min_height_px / camera.fy
+    y_ref, y_cur = reference.y, observed[:, 1]
+    return (np.abs(y_ref) >= limit) & (np.abs(y_cur) >= limit) & (y_ref * y_cur > 0.0)
+
+
+def _closed_form_covariance(
+    reference: ReferencePoints, observed: FloatArray, usable: BoolArray, camera: PinholeCamera, sigma2: float
+) -> FloatArray:
+    """First-order covariance of the closed form: finite differences over every observed coordinate, batched."""
+    idx = np.flatnonzero(usable)
+    xs, ys, depth = reference.x[idx], reference.y[idx], reference.depth[idx]
+    base = observed[idx]
+    n = len(idx)
+    step = 1e-7
+    perturbed = np.repeat(base[None], 2 * n + 1, axis=0)
+    rows = np.arange(2 * n)
+    perturbed[rows, rows // 2, rows % 2] += step
+    rotation = closed_form.rotation_from_sums(closed_form.pair_sums(xs, ys, perturbed[..., 0], perturbed[..., 1]))
+    t_x, t_y = closed_form.translation_least_squares(
+        xs, ys, depth, perturbed[..., 0], perturbed[..., 1], rotation.sin_theta, rotation.cos_theta
+    )
+    theta = np.arctan2(rotation.sin_theta, rotation.cos_theta)
+    values = np.stack((theta, t_x, t_y), axis=1)
+    values[:, 0] = values[-1, 0] + np.angle(np.exp(1j * (values[:, 0] - values[-1, 0])))
+    jac = ((values[:-1] - values[-1]) / step).T  # (3, 2n): ∂(θ, t_x, t_y)/∂(x_i, y_i)
+    # Observation covariance in normalised units: σ²·diag(1/f_x², 1/f_y²) (σ in pixels).
+    scale = np.tile([1.0 / camera.fx**2, 1.0 / camera.fy**2], n)
+    covariance = sigma2 * (jac * scale) @ jac.T
+    return 0.5 * (covariance + covariance.T)
+
+
+def estimate_pose(
+    reference: ReferencePoints,
+    current: npt.ArrayLike,
+    camera: PinholeCamera,
+    *,
+    units: Literal["px", "normalized"] = "px",
+    method: Method = "robust",
+    sigma_px: float | None = None,
+    with_covariance: bool = True,
+    inlier_threshold_px: float = 4.0,
+    confidence: float = 0.99,
+    max_hypotheses: int = 100,
+    max_iterations: int = 10,
+    min_height_px: float = 2.0,
+    rng: np.random.Generator | int | None = 0,
+    backend: Backend = "auto",
+) -> PoseEstimate:
+    """Estimate the relative pose (θ, t_x, t_y) from matched points.
+
+    reference: the object's points in the goal frame (x*, y*, X*).
+    current: the matched points in the current image, (N, 2), row i matching
+        reference point i; pixels (units="px") or normalised coordinates.
+    camera: intrinsics and distortion; the refinement weighs errors in pixels.
+    method:
+        "closed_form" — the paper's §3.2 as written (on the points not near
+            the camera's height, see `closed_form_usable`);
+        "refined" — the closed form, then Gauss–Newton on the pixel
+            reprojection error of all points;
+        "robust" — RANSAC over the closed form on samples of 3, then the
+            closed form on the consensus set and Gauss–Newton on the inliers
+            (reprojection error < inlier_threshold_px), re-selecting the
+            inliers at the refined pose until they stop changing (≤ 3 rounds).
+    sigma_px: pixel noise for the covariance; None estimates it from the
+        residuals (ΣeᵀWe / (2n − 3)).
+    rng: seed or Generator for RANSAC's samples (default 0: reproducible).
+    backend: "numba" kernels when installed ("auto"), or plain "numpy";
+        they agree to rounding.
+
+    Raises EstimationError (a ValueError; `.reason` says why) for mismatched
+    shapes, non-finite values, non-positive depths, too few usable points,
+    points the closed form cannot use (y ≈ 0), degenerate geometry (e.g.
+    all points on one 3-D line), or no consensus.  A returned estimate is
+    always finite.
+    """
+    if method not in ("robust", "refined", "closed_form"):
+        raise ValueError(f"method must be 'robust', 'refined' or 'closed_form', got {method!r}")
+    n = len(reference)
+    observed = _observed_normalized(current, camera, units, n)
+    if n < closed_form.MIN_POINTS:
+        raise EstimationError(Reason.TOO_FEW_POINTS, f"need at least {closed_form.MIN_POINTS} points, got {n}")
+    usable = closed_form_usable(reference, observed, camera, min_height_px)
+    n_usable = int(np.count_nonzero(usable))
+    status = Status.OK if n_usable == n else Status.POINTS_EXCLUDED_FROM_CLOSED_FORM
+    if n_usable < closed_form.MIN_POINTS:
+        raise EstimationError(
+            Reason.NEAR_CAMERA_HEIGHT,
+            f"only {n_usable} of {n} points are {min_height_px} px or more from the camera's height (y = 0)",
+        )
+    fast = _backend_module(backend)
+    x_cur, y_cur = observed[:, 0], observed[:, 1]
+
+    def solve_closed_form(mask: BoolArray) -> tuple[float, float, float]:
+        if fast is not None:
+            return fast.closed_form(reference, x_cur, y_cur, mask)
+        idx = np.flatnonzero(mask)
+        pose = closed_form.closed_form_pose(reference.x[idx], reference.y[idx], reference.depth[idx], x_cur[idx], y_cur[idx])
+        return pose.theta, pose.t_x, pose.t_y
+
+    if method == "closed_form":
+        theta, t_x, t_y = solve_closed_form(usable)
+        model = make_reprojection_model(reference.points, observed, camera)
+        errors = squared_errors_px(model, theta, t_x, t_y)
+        if not np.isfinite(errors).all():
+            raise EstimationError(Reason.DEGENERATE_GEOMETRY, "the closed-form pose puts points at or behind the camera")
+        cost = float(errors.sum())
+        covariance = None
+        if with_covariance:
+            sigma2 = sigma_px**2 if sigma_px is not None else cost / max(2 * n - 3, 1)
+            covariance = _closed_form_covariance(reference, observed, usable, camera, sigma2)
+        return _finish(theta, t_x, t_y, covariance, np.ones(n, dtype=bool), cost, 0, 0, status, method)
+
+    model = make_reprojection_model(reference.points, observed, camera)
+
+    def refine(theta: float, t_x: float, t_y: float, mask: BoolArray | None) -> RefinedPose:
+        if fast is not None:
+            return fast.refine(model, theta, t_x, t_y, mask, max_iterations)
+        return refine_pose(model, theta, t_x, t_y, mask=mask, max_iterations=max_iterations)
+
+    hypotheses = 0
+    if method == "refined":
+        refined = refine(*solve_closed_form(usable), None)
+        inliers = np.ones(n, dtype=bool)
+        iterations = refined.iterations
+    else:
+        generator = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        pool = np.flatnonzero(usable)
+        if fast is not None:
+            consensus = fast.find_consensus(
+                model, reference, x_cur, y_cur, pool,
+                threshold_px=inlier_threshold_px, confidence=confidence, max_hypotheses=max_hypotheses, rng=generator,
+            )
+        else:
+            consensus = find_consensus(
+                model, reference.x, reference.y, reference.depth, x_cur, y_cur, pool,
+                threshold_px=inlier_threshold_px, confidence=confidence, max_hypotheses=max_hypotheses, rng=generator,
+            )
+        hypotheses = consensus.hypotheses
+        if not consensus.reached_confidence:
+            status |= Status.RANSAC_ITERATION_LIMIT
+        inliers = consensus.inliers
+        start = (consensus.theta, consensus.t_x, consensus.t_y)
+        seed_mask = inliers & usable
+        if np.count_nonzero(seed_mask) >= closed_form.MIN_POINTS:
+            try:
+                start = solve_closed_form(seed_mask)
+            except EstimationError:
+                pass  # the consensus sample's own pose is a fine start
+        tau2 = inlier_threshold_px**2
+        iterations = 0
+        for round_ in range(3):
+            refined = refine(*start, inliers)
+            iterations += refined.iterations
+            reselected = squared_errors_px(model, refined.theta, refined.t_x, refined.t_y) < tau2
+            if round_ == 2 or np.array_equal(reselected, inliers) or np.count_nonzero(reselected) <= SAMPLE_SIZE:
+                break
+            inliers = reselected
+            start = (refined.theta, refined.t_x, refined.t_y)
+    if not refined.converged:
+        status |= Status.NOT_CONVERGED
+    h = refined.information
+    det = normalized_determinant(h)
+    if det < DEGENERATE_NORMALIZED_DET:
+        raise EstimationError(Reason.DEGENERATE_GEOMETRY, "the Fisher information is singular: the pose is not determined")
+    if det < WEAKLY_DETERMINED_NORMALIZED_DET:
+        status |= Status.WEAKLY_DETERMINED
+    covariance = None
+    if with_covariance:
+        dof = max(2 * refined.n_points - 3, 1)
+        sigma2 = sigma_px**2 if sigma_px is not None else refined.cost_px2 / dof
+        covariance = sigma2 * inverse_symmetric3(h)
+    return _finish(
+        refined.theta, refined.t_x, refined.t_y, covariance, inliers, refined.cost_px2, iterations, hypotheses, status, method
+    )
+
+
+def _finish(
+    theta: float,
+    t_x: float,
+    t_y: float,
+    covariance: FloatArray | None,
+    inliers: BoolArray,
+    cost_px2: float,
+    iterations: int,
+    hypotheses: int,
+    status: Status,
+    method: str,
+) -> PoseEstimate:
+    n_used = max(int(np.count_nonzero(inliers)), 1)
+    rms = math.sqrt(max(cost_px2, 0.0) / n_used)
+    theta = math.atan2(math.sin(theta), math.cos(theta))
+    values = [theta, t_x, t_y, rms]
+    if not all(math.isfinite(v) for v in values) or (covariance is not None and not np.isfinite(covariance).all()):
+        raise EstimationError(Reason.NUMERICAL_FAILURE, f"non-finite estimate {values}")
+    if covariance is not None:
+        covariance = np.array(covariance, dtype=float)
+        covariance.flags.writeable = False
+    inliers = np.array(inliers, dtype=bool)
+    inliers.flags.writeable = False
+    return PoseEstimate(theta, t_x, t_y, covariance, inliers, rms, iterations, hypotheses, status, method)
