@@ -9,6 +9,7 @@ Zenoh tests can run.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import os
 import sys
@@ -135,6 +136,14 @@ def test_a_hung_inner_run_is_killed_by_the_timeout(kernel: harness.UmlKernel, tm
     assert code == harness.EXIT_TIMEOUT, output
     assert "killed User-Mode Linux" in output
     assert processes_mentioning(str(tmp_path)) == []
+
+
+def test_a_guest_that_cannot_load_can_reports_a_setup_failure(kernel: harness.UmlKernel, tmp_path: Path) -> None:
+    broken = dataclasses.replace(kernel, modules=(tmp_path / "no-such-module.ko",))
+    output = io.StringIO()
+    code = harness.run_in_uml(["--version"], RUN_TIMEOUT_S, kernel=broken, work_dir=tmp_path, output=output)
+    assert code == harness.EXIT_SETUP_FAILED, output.getvalue()
+    assert "cannot load" in output.getvalue()
 
 
 def test_zenoh_peers_talk_over_loopback_inside_the_guest(kernel: harness.UmlKernel, tmp_path: Path) -> None:

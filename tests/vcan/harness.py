@@ -171,8 +171,8 @@ def inner_environment(
     return env
 
 
-def _check_kernel_argument(path: Path) -> None:
-    # Kernel command-line words are split on blanks; quoting there is fragile.
+def check_kernel_argument(path: Path) -> None:
+    """Refuse a path the kernel command line cannot carry: it splits on blanks, and its quoting is fragile."""
     if re.search(r"[\s\"']", str(path)):
         raise HarnessError(f"path {path} holds blanks or quotes; use a work directory without them")
 
@@ -278,7 +278,7 @@ def run_in_uml(
     python = default_python() if python is None else python
     mem_bytes = parse_size(mem)
     run_dir = Path(tempfile.mkdtemp(prefix="objservo-uml-", dir=work_dir))
-    _check_kernel_argument(run_dir)
+    check_kernel_argument(run_dir)
     command = [str(python), "-m", "pytest", "--color=no", "-p", "no:cacheprovider", *pytest_args]
     prepare_run_dir(run_dir, kernel, command, inner_environment(run_dir, python, env), cwd)
     uml_env = dict(os.environ, TMPDIR=str(memory_dir(mem_bytes, [Path("/dev/shm"), run_dir])))
@@ -374,7 +374,8 @@ def run_on_host(pytest_args: Sequence[str], *, python: Path | None = None, cwd: 
     return subprocess.run([str(python), "-m", "pytest", *pytest_args], cwd=cwd).returncode
 
 
-def _split_at_double_dash(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+def split_at_double_dash(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """The harness's own arguments and, after the first ``--``, pytest's."""
     if "--" in argv:
         index = list(argv).index("--")
         return list(argv[:index]), list(argv[index + 1 :])
@@ -383,7 +384,7 @@ def _split_at_double_dash(argv: Sequence[str]) -> tuple[list[str], list[str]]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: run PYTEST_ARGS on a real vcan0, on the host when possible, else in UML."""
-    own_args, pytest_args = _split_at_double_dash(sys.argv[1:] if argv is None else argv)
+    own_args, pytest_args = split_at_double_dash(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(
         prog="python -m tests.vcan.harness",
         description="Run pytest on a real SocketCAN vcan0: on the host when it can have one, "
