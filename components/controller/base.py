@@ -21,6 +21,7 @@ __all__ = [
     "ControllerMode",
     "VelocityLimits",
     "STOP",
+    "clip_velocity",
     "finite_or_ceiling",
     "limit_acceleration",
     "limit_velocity",
@@ -114,6 +115,12 @@ def limit_velocity(command: Command, limits: VelocityLimits) -> Command:
     if scale == 1.0:
         return Command(v, omega)
     return Command(v * scale, omega * scale)
+
+
+def clip_velocity(command: Command, limits: VelocityLimits) -> Command:
+    """Clip v and ω each to its own bound (changes the curvature when either saturates)."""
+    v, omega = finite_or_ceiling(command.v), finite_or_ceiling(command.omega)
+    return Command(max(-limits.v_max, min(limits.v_max, v)), max(-limits.omega_max, min(limits.omega_max, omega)))
 
 
 def limit_acceleration(

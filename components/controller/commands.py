@@ -13,6 +13,9 @@ def _configure_paper_cases(parser: argparse.ArgumentParser) -> None:
                         help="add Gaussian pose noise: σ = 2 mm on t_x, t_y and 0.05° on θ (seeded)")
     parser.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     parser.add_argument("--duration", type=float, default=120.0, help="simulated time per run [s] (default 120)")
+    parser.add_argument("--saturation", choices=("scale", "clip"), default="scale",
+                        help="how the robot bounds (v, ω) in cases 3-4: one common factor, keeping the "
+                             "curvature (default), or each clipped on its own")
     parser.add_argument("--no-figures", action="store_true", help="write summary.json only")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a Markdown table")
 
@@ -35,17 +38,20 @@ def _run_paper_cases(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     noise = PoseNoise() if args.noise else None
-    runs = run_study(dt=args.dt, duration=args.duration, noise=noise, seed=args.seed)
+    runs = run_study(dt=args.dt, duration=args.duration, noise=noise, seed=args.seed, saturation=args.saturation)
     rows = [run_metrics(run) for run in runs]
     settings = {
         "dt_s": args.dt,
         "duration_s": args.duration,
         "noise": None if noise is None else {"sigma_xy_m": noise.sigma_xy, "sigma_theta_rad": noise.sigma_theta},
         "seed": args.seed,
+        "saturation": args.saturation,
     }
     write_summary(rows, out / "summary.json", settings)
     if not args.no_figures:
         suffix = f" — dt = {args.dt:g} s" + (", pose noise 2 mm / 0.05°" if noise else ", ideal feedback")
+        if args.saturation != "scale":
+            suffix += f", {args.saturation}ped limits"
         write_figures(runs, out, suffix)
     if args.json:
         print(json.dumps({"settings": settings, "cases": rows}, indent=2))

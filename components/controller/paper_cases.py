@@ -14,9 +14,10 @@ Cases (the paper's table "POSES SETTING FOR DIFFERENT CASES"; limits from its te
     3  (5, 5, π/6) → (16, 6, π/6)     |v| ≤ 1 m/s, |ω| ≤ 1 rad/s
     4  (5, 5, 0)   → (16, 6, π/6)     |v| ≤ 1 m/s, |ω| ≤ 1 rad/s
 
-Where limits apply, the robot saturates every controller's command by one common
-factor on (v, ω) (curvature kept, base.limit_velocity); the paper does not say
-how it bounded them.  The practical controller always runs with its own limits
+Where limits apply, the robot saturates every controller's command, by default
+by one common factor on (v, ω) (curvature kept, base.limit_velocity), or with
+saturation="clip" each of v and ω on its own (base.clip_velocity); the paper
+does not say how it bounded them, and case 3's path lengths depend on it.  The practical controller always runs with its own limits
 (1 m/s, 1 rad/s, 1 m/s², 2 rad/s²), so in cases 1–2 it is slower than the
 unbounded laws.  Park–Kuipers needs a v_max; it gets 1 m/s in every case.
 
@@ -42,7 +43,7 @@ import numpy as np
 from interfaces.frames import Pose2D, RelativePose, relative_camera_pose, wrap_angle
 
 from .adapters import reconstruction_controller, strict_paper_controller
-from .base import Controller, VelocityLimits, limit_velocity
+from .base import Command, Controller, VelocityLimits, clip_velocity, limit_velocity
 from .chained import chained_state_from_pose
 from .kinematics import integrate_unicycle
 from .park_kuipers import NavDockingController, ParkKuipersParameters
@@ -54,6 +55,7 @@ __all__ = [
     "PaperCase",
     "PoseNoise",
     "Run",
+    "SATURATIONS",
     "make_controller",
     "markdown_table",
     "run_metrics",
@@ -103,6 +105,12 @@ _STYLE: dict[str, dict[str, Any]] = {
 ZOOM_HALF_WIDTH_M = 0.15
 
 
+SATURATIONS: dict[str, Callable[[Command, VelocityLimits], Command]] = {
+    "scale": limit_velocity,
+    "clip": clip_velocity,
+}
+
+
 @dataclass(frozen=True)
 class PoseNoise:
     """Gaussian noise added to each relative-pose sample."""
@@ -112,11 +120,15 @@ class PoseNoise:
 
 
 def make_controller(name: str, case: PaperCase, noise: PoseNoise | None) -> Controller:
-    """The controller `name` configured for `case` (and, for the practical one, the noise model)."""
+    """The controller `name` configured for `case` (and, for the practical one, the noise model).
+
+    The pure laws get no limits of their own: the simulated robot saturates them.  The
+    practical controller and Nav2's law bound their own commands, as they would on a robot.
+    """
     if name == "paper":
-        return strict_paper_controller(limits=case.limits)
+        return strict_paper_controller()
     if name == "reconstruction":
-        return reconstruction_controller(limits=case.limits)
+        return reconstruction_controller()
     if name == "paper_practical":
         sigma_xy, sigma_theta = (noise.sigma_xy, noise.sigma_theta) if noise else (0.0, 0.0)
         v_max = min(1.0, case.limits.v_max)
@@ -152,8 +164,10 @@ def simulate(
     duration: float = 120.0,
     noise: PoseNoise | None = None,
     seed: int = 0,
+    saturation: str = "scale",
 ) -> Run:
     """Run `controller` on `case` for `duration` seconds with control period dt."""
+    saturate = SATURATIONS[saturation]
     steps = int(round(duration / dt))
     rng = np.random.default_rng([seed, case.number])
     noise_samples = (
@@ -173,7 +187,7 @@ def simulate(
         if noise_samples is not None:
             d_theta, d_x, d_y = noise_samples[k]
             measured = RelativePose(truth.theta + d_theta, truth.t_x + d_x, truth.t_y + d_y)
-        command = limit_velocity(controller.step(measured, dt), case.limits)
+        command = saturate(controller.step(measured, dt), case.limits)
         commands[k] = command
         modes.append(controller.mode.value)
         pose = integrate_unicycle(pose, command, dt)
@@ -218,9 +232,10 @@ def run_study(
     seed: int = 0,
     controllers: Sequence[str] = tuple(CONTROLLER_LABELS),
     cases: Sequence[PaperCase] = PAPER_CASES,
+    saturation: str = "scale",
 ) -> list[Run]:
     return [
-        simulate(case, make_controller(name, case, noise), dt, duration, noise, seed)
+        simulate(case, make_controller(name, case, noise), dt, duration, noise, seed, saturation)
         for case in cases
         for name in controllers
     ]
@@ -387,4 +402,3 @@ def _save(fig: Any, path: Path) -> Path:
     return path
 
 
-StudyRunner = Callable[..., list[Run]]
