@@ -276,12 +276,12 @@ def run_in_uml(
     output = sys.stdout if output is None else output
     kernel = find_uml_kernel() if kernel is None else kernel
     python = default_python() if python is None else python
-    mem_bytes = parse_size(mem)
-    run_dir = Path(tempfile.mkdtemp(prefix="objservo-uml-", dir=work_dir))
-    check_kernel_argument(run_dir)
+    base = Path(tempfile.gettempdir()) if work_dir is None else work_dir
+    check_kernel_argument(base)
+    uml_env = dict(os.environ, TMPDIR=str(memory_dir(parse_size(mem), [Path("/dev/shm"), base])))
+    run_dir = Path(tempfile.mkdtemp(prefix="objservo-uml-", dir=base))
     command = [str(python), "-m", "pytest", "--color=no", "-p", "no:cacheprovider", *pytest_args]
     prepare_run_dir(run_dir, kernel, command, inner_environment(run_dir, python, env), cwd)
-    uml_env = dict(os.environ, TMPDIR=str(memory_dir(mem_bytes, [Path("/dev/shm"), run_dir])))
 
     console_log = run_dir / "console.log"
     kernel_log = run_dir / "uml-stderr.log"
