@@ -1,0 +1,228 @@
+"""The motor driver's configuration: a TOML file decoded into typed, checked Structs.
+
+Every value is checked when the file is loaded, and a bad one raises
+`ConfigError` naming its key (``limits.max_linear_m_s``) and the file, before
+anything touches the bus.  `default.toml` beside this module documents every
+key; a file only needs the keys it changes (missing tables and keys take the
+defaults below).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import msgspec
+
+from interfaces.odrive_can import MAX_NODE_ID, AxisError
+
+DEFAULT_CONFIG_PATH = Path(__file__).with_name("default.toml")
+
+_BIG = 1e9  # bounds below are sanity bounds: a value beyond them is a typo, not a robot
+Positive = Annotated[float, msgspec.Meta(gt=0.0, le=_BIG)]
+NonNegative = Annotated[float, msgspec.Meta(ge=0.0, le=_BIG)]
+NodeId = Annotated[int, msgspec.Meta(ge=0, le=MAX_NODE_ID)]
+Direction = Literal[1, -1]
+RateHz = Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)]
+
+
+class ConfigError(ValueError):
+    """A configuration that must not be run; the message names the file and the key."""
+
+
+class _Section(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    pass
+
+
+class CanSection(_Section, frozen=True):
+    """Which bus: any python-can interface (socketcan vcan0/can0, virtual, udp_multicast...)."""
+
+    interface: str = "socketcan"
+    channel: str = "vcan0"
+    # bit/s; 0 leaves it to the interface (SocketCAN sets it with `ip link`, not here).
+    bitrate: Annotated[int, msgspec.Meta(ge=0, le=8_000_000)] = 0
+    # Extra keyword arguments for can.Bus (e.g. receive_own_messages = false).
+    options: dict[str, Any] = msgspec.field(default_factory=dict)
+    # How long a send may wait for room in the transmit queue before it counts as a fault.
+    send_timeout_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.005
+    reopen_initial_s: Positive = 0.2
+    reopen_max_s: Positive = 2.0
+    # Error frames within this window keep the status degraded.
+    error_frame_hold_s: Positive = 2.0
+
+
+class AxesSection(_Section, frozen=True):
+    """The two ODrive axes, and which motor direction drives each wheel forward."""
+
+    left_node_id: NodeId = 0
+    right_node_id: NodeId = 1
+    # +1: positive motor turns/s drives that wheel forward; -1: the motor is mounted mirrored.
+    left_direction: Direction = 1
+    right_direction: Direction = -1
+
+
+class GeometrySection(_Section, frozen=True):
+    wheel_radius_m: Positive = 0.05
+    track_width_m: Positive = 0.30
+    # Motor turns per wheel turn (1.0 for hub motors).
+    gear_ratio: Positive = 1.0
+
+
+class LimitsSection(_Section, frozen=True):
+    max_linear_m_s: Positive = 0.5
+    max_angular_rad_s: Positive = 1.5
+    max_linear_accel_m_s2: Positive = 1.0
+    max_angular_accel_rad_s2: Positive = 4.0
+    # At the motor: a (v, ω) that would need more is scaled down, keeping its curvature.
+    max_motor_turns_s: Positive = 10.0
+
+
+class TimingSection(_Section, frozen=True):
+    command_rate_hz: RateHz = 50.0
+    # No fresh velocity command for this long → zero velocity.
+    command_timeout_s: Positive = 0.2
+    # Also send a new command at once, not only at the next period (lower latency).
+    send_on_command: bool = True
+    publish_rate_hz: RateHz = 50.0
+    status_period_s: Positive = 1.0
+    # An axis not heard for this long is lost (ODrive sends a heartbeat every ~100 ms).
+    heartbeat_timeout_s: Positive = 0.5
+    encoder_timeout_s: Positive = 0.2
+    # Bring-up: confirmation from a heartbeat within confirm_s, else retry with backoff.
+    bringup_confirm_s: Positive = 1.0
+    retry_initial_s: Positive = 0.5
+    retry_max_s: Positive = 5.0
+    # While the e-stop is latched, the CAN Estop is repeated this often (late joiners hear it).
+    estop_repeat_s: Positive = 0.5
+
+
+_RECOVERABLE_DEFAULT = ["WATCHDOG_TIMER_EXPIRED", "MISSING_INPUT", "TIMING_ERROR",
+                        "MISSING_ESTIMATE", "DC_BUS_UNDER_VOLTAGE"]
+
+
+class RecoverySection(_Section, frozen=True):
+    """Which axis errors the driver clears by itself (with backoff); any other error latches
+    a fault that only an explicit reset (EmergencyStop engaged=False, reset=True) releases."""
+
+    auto_clear_errors: list[str] = msgspec.field(default_factory=lambda: list(_RECOVERABLE_DEFAULT))
+
+
+class OdometrySection(_Section, frozen=True):
+    # A wheel step larger than this between two encoder samples is a glitch (an axis
+    # reboot resets its position): the step is dropped, not integrated.
+    max_wheel_step_rad: Positive = 3.0
+
+
+class DriverConfig(_Section, frozen=True):
+    robot_id: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_\-]{1,64}$")] = "robot1"
+    can: CanSection = msgspec.field(default_factory=CanSection)
+    axes: AxesSection = msgspec.field(default_factory=AxesSection)
+    geometry: GeometrySection = msgspec.field(default_factory=GeometrySection)
+    limits: LimitsSection = msgspec.field(default_factory=LimitsSection)
+    timing: TimingSection = msgspec.field(default_factory=TimingSection)
+    recovery: RecoverySection = msgspec.field(default_factory=RecoverySection)
+    odometry: OdometrySection = msgspec.field(default_factory=OdometrySection)
+
+    @property
+    def command_period_s(self) -> float:
+        return 1.0 / self.timing.command_rate_hz
+
+    @property
+    def auto_clear_mask(self) -> int:
+        mask = 0
+        for name in self.recovery.auto_clear_errors:
+            mask |= AxisError[name].value
+        return mask
+
+
+def _check_relations(config: DriverConfig) -> list[tuple[str, str]]:
+    """Checks across keys that types alone cannot express: (key, problem) pairs."""
+    problems: list[tuple[str, str]] = []
+    if config.axes.left_node_id == config.axes.right_node_id:
+        problems.append(("axes.right_node_id",
+                         f"must differ from axes.left_node_id (both {config.axes.left_node_id})"))
+    if not config.can.channel.strip():
+        problems.append(("can.channel", "must not be empty"))
+    try:
+        import can
+
+        if config.can.interface not in can.VALID_INTERFACES:
+            problems.append(("can.interface", f"{config.can.interface!r} is not a python-can interface; "
+                                              f"known: {', '.join(sorted(can.VALID_INTERFACES))}"))
+    except ImportError:  # pragma: no cover - python-can is a dependency
+        problems.append(("can.interface", "python-can is not installed"))
+    reserved = {"interface", "channel", "bitrate"} & set(config.can.options)
+    if reserved:
+        problems.append(("can.options", f"{', '.join(sorted(reserved))} belong in [can] itself"))
+    if config.can.reopen_max_s < config.can.reopen_initial_s:
+        problems.append(("can.reopen_max_s", "must be ≥ can.reopen_initial_s"))
+    timing = config.timing
+    period = 1.0 / timing.command_rate_hz
+    if timing.command_timeout_s <= period:
+        problems.append(("timing.command_timeout_s",
+                         f"{timing.command_timeout_s} s must exceed one command period ({period:.4g} s)"))
+    if timing.retry_max_s < timing.retry_initial_s:
+        problems.append(("timing.retry_max_s", "must be ≥ timing.retry_initial_s"))
+    if timing.heartbeat_timeout_s <= 0.1:
+        problems.append(("timing.heartbeat_timeout_s",
+                         "must exceed the axes' heartbeat period (0.1 s) with margin"))
+    for index, name in enumerate(config.recovery.auto_clear_errors):
+        if name not in AxisError.__members__ or name == "NONE":
+            known = ", ".join(n for n in AxisError.__members__ if n != "NONE")
+            problems.append((f"recovery.auto_clear_errors[{index}]",
+                             f"{name!r} is not an axis error; known: {known}"))
+        elif name == "ESTOP_REQUESTED":
+            problems.append((f"recovery.auto_clear_errors[{index}]",
+                             "ESTOP_REQUESTED must not clear itself: it needs an explicit reset"))
+    return problems
+
+
+def parse_config(data: dict[str, Any], source: str = "<config>") -> DriverConfig:
+    """A checked DriverConfig from a decoded TOML document, or ConfigError naming the bad key."""
+    try:
+        config = msgspec.convert(data, DriverConfig)
+    except msgspec.ValidationError as error:
+        raise ConfigError(f"{source}: {_explain(str(error), data)}") from None
+    for section in (config.geometry, config.limits, config.timing, config.can, config.odometry):
+        for name in section.__struct_fields__:
+            value = getattr(section, name)
+            if isinstance(value, float) and not math.isfinite(value):  # pragma: no cover - Meta bounds
+                raise ConfigError(f"{source}: {name} must be finite")
+    problems = _check_relations(config)
+    if problems:
+        raise ConfigError(f"{source}: " + "; ".join(f"{key}: {problem}" for key, problem in problems))
+    return config
+
+
+def load_config(path: Path | str | None = None) -> DriverConfig:
+    """Load and check a TOML config file (default: default.toml beside this module)."""
+    path = DEFAULT_CONFIG_PATH if path is None else Path(path)
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise ConfigError(f"cannot read motor driver config {path}: {error.strerror or error}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML: {error}") from None
+    return parse_config(data, str(path))
+
+
+def _explain(message: str, data: dict[str, Any]) -> str:
+    """msgspec's "Expected `float` > 0.0 - at `$.limits.max_linear_m_s`" →
+    "limits.max_linear_m_s: Expected `float` > 0.0, got nan"."""
+    text, sep, where = message.rpartition(" - at `")
+    if not sep:
+        return message
+    key = where.rstrip("`").removeprefix("$").removeprefix(".")
+    value: Any = data
+    for part in key.replace("[", ".").replace("]", "").split("."):
+        try:
+            value = value[int(part)] if isinstance(value, list) else value[part]
+        except (KeyError, IndexError, ValueError, TypeError):
+            return f"{key or 'top level'}: {text}"
+    if "got" not in text and "value" not in text and not isinstance(value, dict):
+        text += f", got {value!r}"
+    return f"{key or 'top level'}: {text}"
