@@ -78,8 +78,9 @@ def discover() -> CommandRegistry:
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as error:
-            if error.name == module_name:
-                continue  # that component offers no commands
+            if error.name is not None and module_name.startswith(error.name):
+                continue  # that package, or its commands module, is not there: no commands
+
             raise
         module.register(registry)
     return registry
