@@ -45,14 +45,17 @@ class DiffDriveGeometry:
 
 
 def arc_increment(distance: float, heading_change: float) -> Pose2D:
-    """Body-frame displacement after travelling `distance` along an arc turning `heading_change`."""
-    if abs(heading_change) < 1e-9:
-        # Second-order series of sin(h)/h and (1 − cos h)/h: exact to rounding here.
-        return Pose2D(distance * (1.0 - heading_change**2 / 6.0), distance * heading_change / 2.0,
-                      heading_change)
-    radius = distance / heading_change
-    return Pose2D(radius * math.sin(heading_change), radius * (1.0 - math.cos(heading_change)),
-                  wrap_angle(heading_change))
+    """Body-frame displacement after travelling `distance` along an arc turning `heading_change`.
+
+    Written with sin(h)/h and 2·sin²(h/2)/h, which have no cancellation for small
+    turns, so straight lines and tiny turns are as exact as large ones.
+    """
+    if heading_change == 0.0:
+        return Pose2D(distance, 0.0, 0.0)
+    half = 0.5 * heading_change
+    sin_ratio = math.sin(heading_change) / heading_change
+    versine_ratio = math.sin(half) * math.sin(half) / half  # (1 − cos h)/h
+    return Pose2D(distance * sin_ratio, distance * versine_ratio, wrap_angle(heading_change))
 
 
 def integrate_unicycle(pose: Pose2D, v: float, omega: float, dt: float) -> Pose2D:

@@ -9,34 +9,22 @@ the body's.
 
 from __future__ import annotations
 
-import math
 
+from interfaces import diff_drive
 from interfaces.frames import Pose2D, RelativePose, wrap_angle
 
 from .base import Command
 
 __all__ = ["arc_increment", "integrate_unicycle", "predict_relative_pose"]
 
-# Below this |ω·dt| the sin/cos ratios are evaluated by their series (no 0/0).
-_SMALL_TURN = 1e-6
-
-
 def arc_increment(command: Command, dt: float) -> Pose2D:
     """The body's displacement, in its own starting frame, after (v, ω) held for dt (exact arc)."""
-    turn = command.omega * dt
-    if abs(turn) < _SMALL_TURN:
-        sin_ratio = 1.0 - turn * turn / 6.0  # sin(a)/a
-        cos_ratio = turn / 2.0 - turn**3 / 24.0  # (1 − cos a)/a
-    else:
-        sin_ratio = math.sin(turn) / turn
-        cos_ratio = (1.0 - math.cos(turn)) / turn
-    distance = command.v * dt
-    return Pose2D(distance * sin_ratio, distance * cos_ratio, wrap_angle(turn))
+    return diff_drive.arc_increment(command.v * dt, command.omega * dt)
 
 
 def integrate_unicycle(pose: Pose2D, command: Command, dt: float) -> Pose2D:
     """World pose after holding `command` for dt from `pose` (exact, no discretisation error)."""
-    return pose.compose(arc_increment(command, dt))
+    return diff_drive.integrate_unicycle(pose, command.v, command.omega, dt)
 
 
 def predict_relative_pose(pose: RelativePose, command: Command, dt: float) -> RelativePose:
