@@ -1,0 +1,69 @@
+"""Ground truth of a simulated frame: poses, the true relative pose and the true chained state.
+
+For scoring only, never for control.  The relative pose is the paper's
+(θ, t_x, t_y) with P = R(θ)P* + T (interfaces/frames.py, `relative_camera_pose`),
+from the current camera to the goal camera, which is fixed to the object.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from interfaces.frames import Pose2D, RelativePose, relative_camera_pose
+from interfaces.messages import GroundTruth, Header, Pose2DMsg
+
+
+class ChainedTruth(NamedTuple):
+    z0: float
+    z1: float
+    z2: float
+
+
+def chained_state_from_relative_pose(pose: RelativePose) -> ChainedTruth:
+    """(z0, z1, z2) = (−θ, t_y, −t_x): the self-consistent chained form of DESIGN.md §2 (paper errata).
+
+    The controller owns the official conversion (components/controller/chained.py,
+    `chained_state_from_pose`); this is the same formula, kept here so that the
+    simulator's truth does not depend on the controller package.
+    """
+    return ChainedTruth(-pose.theta, pose.t_y, -pose.t_x)
+
+
+class Truth(NamedTuple):
+    robot: Pose2D
+    camera: Pose2D
+    object: Pose2D
+    goal_camera: Pose2D
+    relative: RelativePose
+    chained: ChainedTruth
+    object_visible: bool
+
+
+def ground_truth(robot: Pose2D, camera_in_body: Pose2D, object_pose: Pose2D, goal_camera_in_object: Pose2D,
+                 object_visible: bool) -> Truth:
+    camera = robot.compose(camera_in_body)
+    goal_camera = object_pose.compose(goal_camera_in_object)
+    relative = relative_camera_pose(camera, goal_camera)
+    return Truth(robot, camera, object_pose, goal_camera, relative,
+                 chained_state_from_relative_pose(relative), object_visible)
+
+
+def _pose_msg(pose: Pose2D) -> Pose2DMsg:
+    return Pose2DMsg(x=float(pose.x), y=float(pose.y), yaw=float(pose.yaw))
+
+
+def truth_message(truth: Truth, header: Header) -> GroundTruth:
+    return GroundTruth(
+        header=header,
+        robot=_pose_msg(truth.robot),
+        camera=_pose_msg(truth.camera),
+        object=_pose_msg(truth.object),
+        goal_camera=_pose_msg(truth.goal_camera),
+        theta=float(truth.relative.theta),
+        t_x=float(truth.relative.t_x),
+        t_y=float(truth.relative.t_y),
+        z0=float(truth.chained.z0),
+        z1=float(truth.chained.z1),
+        z2=float(truth.chained.z2),
+        object_visible=bool(truth.object_visible),
+    )
