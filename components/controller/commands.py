@@ -67,3 +67,28 @@ def register(registry) -> None:  # noqa: ANN001 - components.cli.CommandRegistry
         _configure_paper_cases,
         _run_paper_cases,
     )
+    registry.add_runnable("controller", "the parking controller: poses in, velocity commands out",
+                          _configure_node, _run_node)
+
+
+def _configure_node(parser: argparse.ArgumentParser) -> None:
+    from pathlib import Path
+
+    from interfaces import session
+
+    parser.add_argument("--config", type=Path, default=Path(__file__).with_name("default.toml"),
+                        help="controller configuration (TOML); default components/controller/default.toml")
+    session.add_arguments(parser)
+
+
+def _run_node(args: argparse.Namespace) -> int:
+    from components.config import ConfigError
+    from components.controller.node import run_controller
+    from components.node import configure_logging
+    from interfaces.session import settings_from_arguments
+
+    configure_logging()
+    try:
+        return run_controller(args.config, settings_from_arguments(args))
+    except ConfigError as error:
+        raise SystemExit(f"controller: {error}") from None

@@ -1,0 +1,77 @@
+"""Component configuration files: TOML decoded into checked msgspec Structs.
+
+One loader for every component: a bad value raises `ConfigError` naming the
+file and the key (``timing.command_timeout_s: Expected `float` > 0.0``), an
+unknown key is called out as a probable typo, and nothing starts on a config
+that would not run. Each component defines its Struct (frozen,
+forbid_unknown_fields) and a `default.toml` beside it showing every key.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tomllib
+from pathlib import Path
+from typing import Annotated, TypeVar
+
+import msgspec
+
+S = TypeVar("S", bound=msgspec.Struct)
+
+RobotId = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_\-]{1,64}$")]
+RateHz = Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)]
+Seconds = Annotated[float, msgspec.Meta(gt=0.0, le=1e6)]
+
+
+class ConfigError(ValueError):
+    """A configuration that must not be run; the message names the file and the key."""
+
+
+class Section(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Base of configuration tables: unknown keys are errors, not silently ignored."""
+
+
+def load_toml_config(path: str | os.PathLike[str], struct: type[S],
+                     error: type[ValueError] = ConfigError) -> S:
+    """Decode a TOML file into `struct`; `error` names the file and the offending key."""
+    path = Path(path)
+    try:
+        document = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise error(f"{path}: no such configuration file") from None
+    except (OSError, UnicodeDecodeError) as problem:
+        raise error(f"{path}: cannot be read ({problem})") from None
+    except tomllib.TOMLDecodeError as problem:
+        raise error(f"{path}: not valid TOML ({problem})") from None
+    return decode_config(document, struct, source=str(path), error=error)
+
+
+def decode_config(document: object, struct: type[S], *, source: str = "<config>",
+                  error: type[ValueError] = ConfigError) -> S:
+    try:
+        return msgspec.convert(document, struct)
+    except msgspec.ValidationError as problem:
+        raise error(f"{source}: {explain_validation_error(str(problem))}") from None
+
+
+def explain_validation_error(message: str) -> str:
+    """msgspec's 'Expected `int`, got `str` - at `$.images.rate_hz`' → 'images.rate_hz: Expected ...'."""
+    match = re.search(r" - at `\$\.?(.*)`$", message)
+    if not match:
+        return message
+    key = match.group(1) or "(top level)"
+    detail = message[: match.start()]
+    for pattern, what in ((r"Object contains unknown field `(.+)`", "unknown key (a typo?)"),
+                          (r"Object missing required field `(.+)`", "required key is missing")):
+        found = re.match(pattern, detail)
+        if found:
+            name = found.group(1)
+            return f"{match.group(1) + '.' if match.group(1) else ''}{name}: {what}"
+    return f"{key}: {detail}"
+
+
+def resolve(base: Path, value: str) -> Path:
+    """A path from a configuration file, relative to that file's folder."""
+    path = Path(os.path.expanduser(value))
+    return path if path.is_absolute() else (base / path)

@@ -1,0 +1,70 @@
+"""The controller component's configuration (`objservo run controller --config FILE`).
+
+`default.toml` beside this file shows every key. Gains of the practical law
+(PracticalParameters) may be overridden in [practical]; its defaults suit the
+pose noise the pipeline's estimator gives at 1–3 m.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+import msgspec
+
+from components.config import RateHz, RobotId, Section, Seconds
+
+Law = Literal["practical", "paper", "reconstruction", "park_kuipers"]
+Positive = Annotated[float, msgspec.Meta(gt=0.0, le=1e6)]
+
+
+class LimitsSection(Section, frozen=True):
+    """Bounds of the strict laws (the practical law has its own in [practical])."""
+
+    v_max_m_s: Positive = 0.5
+    omega_max_rad_s: Positive = 1.0
+
+
+class ControllerConfig(Section, frozen=True):
+    robot_id: RobotId = "robot1"
+    law: Law = "practical"
+    # Commands are re-sent at this rate between poses, so the driver's timeout stays fed.
+    tick_rate_hz: RateHz = 50.0
+    # A pose older than this (wall clock since it arrived) stops the robot.
+    max_pose_age_s: Seconds = 0.25
+    nominal_dt_s: Seconds = 1.0 / 30.0
+    max_dt_s: Seconds = 0.2
+    limits: LimitsSection = msgspec.field(default_factory=LimitsSection)
+    # Overrides of components.controller.practical.PracticalParameters fields (angles in radians).
+    practical: dict[str, Any] = msgspec.field(default_factory=dict)
+    status_period_s: Seconds = 1.0
+
+
+def build_law(config: ControllerConfig):  # noqa: ANN201 - a components.controller.base.Controller
+    from components.controller.adapters import reconstruction_controller, strict_paper_controller
+    from components.controller.base import VelocityLimits
+    from components.controller.park_kuipers import NavDockingController, ParkKuipersParameters
+    from components.controller.practical import PracticalController, PracticalParameters
+
+    limits = VelocityLimits(config.limits.v_max_m_s, config.limits.omega_max_rad_s)
+    if config.law == "practical":
+        known = set(PracticalParameters.__dataclass_fields__) - {"paper", "strict"}
+        unknown = set(config.practical) - known
+        if unknown:
+            raise ValueError(f"practical: unknown keys {sorted(unknown)}; known: {sorted(known)}")
+        return PracticalController(PracticalParameters(**config.practical))
+    if config.practical:
+        raise ValueError(f"[practical] is set but law is {config.law!r}")
+    if config.law == "paper":
+        return strict_paper_controller(limits=limits)
+    if config.law == "reconstruction":
+        return reconstruction_controller(limits=limits)
+    return NavDockingController(ParkKuipersParameters(v_max=config.limits.v_max_m_s,
+                                                      omega_max=config.limits.omega_max_rad_s))
+
+
+def check(config: ControllerConfig) -> None:
+    if not config.nominal_dt_s <= config.max_dt_s:
+        raise ValueError("nominal_dt_s must be ≤ max_dt_s")
+    if not all(math.isfinite(v) for v in (config.max_pose_age_s, config.nominal_dt_s)):
+        raise ValueError("timings must be finite")

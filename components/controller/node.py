@@ -1,0 +1,80 @@
+"""The controller's process: poses in, velocity commands and the controller's state out.
+
+A thin shell around loop.ControlLoop: Zenoh delivers RelativePoseEstimate on
+the estimator's key; a tick at `tick_rate_hz` asks the loop what to command and
+publishes VelocityCommand (express, high priority) and ControllerState. The
+command's header carries the camera stamp of the pose it derives from.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+from components.config import ConfigError, load_toml_config
+from components.controller.chained import chained_state_from_pose
+from components.controller.config import ControllerConfig, build_law, check
+from components.controller.loop import ControlLoop, LoopTiming, PoseSample
+from components.node import Node
+from interfaces.frames import RelativePose
+from interfaces.keys import CONTROLLER_CMD_VEL, CONTROLLER_STATE, ESTIMATOR_POSE
+from interfaces.messages import ComponentHealth, ControllerMode, ControllerState, RelativePoseEstimate, VelocityCommand
+from interfaces.session import ZenohSettings
+
+
+def run_controller(config_path: Path, settings: ZenohSettings) -> int:
+    config = load_toml_config(config_path, ControllerConfig)
+    try:
+        check(config)
+        law = build_law(config)
+    except ValueError as error:
+        raise ConfigError(f"{config_path}: {error}") from None
+    loop = ControlLoop(law, LoopTiming(max_pose_age_s=config.max_pose_age_s, nominal_dt_s=config.nominal_dt_s,
+                                       max_dt_s=config.max_dt_s))
+    lock = threading.Lock()
+    last_pose = RelativePose(0.0, 0.0, 0.0)
+
+    with Node("controller", config.robot_id, settings, status_period_s=config.status_period_s) as node:
+        commands = node.publisher(CONTROLLER_CMD_VEL)
+        states = node.publisher(CONTROLLER_STATE)
+
+        def on_pose(estimate: RelativePoseEstimate) -> None:
+            nonlocal last_pose
+            pose = RelativePose(estimate.theta, estimate.t_x, estimate.t_y)
+            with lock:
+                if estimate.valid:
+                    last_pose = pose
+                loop.on_pose(PoseSample(pose, estimate.valid, estimate.header.source_stamp_ns,
+                                        time.monotonic(), estimate.status))
+
+        node.subscribe(ESTIMATOR_POSE, on_pose)
+        node.set_health(ComponentHealth.OK, f"law {law.name}")
+        period = 1.0 / config.tick_rate_hz
+        next_tick = time.monotonic()
+        previous_mode: ControllerMode | None = None
+        while not node.stop_requested:
+            with lock:
+                decision = loop.tick(time.monotonic())
+                pose = last_pose
+            commands.publish(VelocityCommand(
+                header=commands.header(source_stamp_ns=decision.camera_stamp_ns, frame_id="body"),
+                v=decision.command.v, omega=decision.command.omega))
+            if decision.new or decision.mode != previous_mode:
+                z = chained_state_from_pose(pose)
+                states.publish(ControllerState(
+                    header=states.header(source_stamp_ns=decision.camera_stamp_ns), law=law.name,
+                    mode=decision.mode, z0=z.z0, z1=z.z1, z2=z.z2, v=decision.command.v,
+                    omega=decision.command.omega, detail=decision.detail))
+                if decision.mode != previous_mode:
+                    node.log.info("mode %s %s", decision.mode.value, decision.detail)
+                previous_mode = decision.mode
+            node.count(f"mode:{decision.mode.value}")
+            next_tick += period
+            delay = next_tick - time.monotonic()
+            if delay < -period:  # fell behind (a pause): do not burst to catch up
+                next_tick = time.monotonic()
+                delay = 0.0
+            node.wait(max(delay, 0.0))
+        commands.publish(VelocityCommand(header=commands.header(frame_id="body"), v=0.0, omega=0.0))
+    return 0
