@@ -27,7 +27,7 @@ def test_a_partial_file_overrides_only_its_keys(tmp_path: Path) -> None:
                     '[geometry]\ngear_ratio = 9\n[can.options]\nreceive_own_messages = false\n')
     config = load_config(path)
     assert (config.robot_id, config.can.interface, config.can.channel) == ("r2", "virtual", "bus7")
-    assert config.geometry.gear_ratio == 9.0 and config.geometry.wheel_radius_m == 0.05
+    assert config.geometry.gear_ratio == 9.0 and config.geometry.wheel_radius_m == 0.08
     assert config.can.options == {"receive_own_messages": False}
     assert config.auto_clear_mask & AxisError.WATCHDOG_TIMER_EXPIRED
     assert not config.auto_clear_mask & AxisError.DRV_FAULT

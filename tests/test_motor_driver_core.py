@@ -316,7 +316,8 @@ def test_an_encoder_jump_is_dropped_and_garbage_refused() -> None:
 
 
 def config(**sections: dict) -> DriverConfig:
-    data: dict = {"geometry": {"gear_ratio": 4.0}, "limits": {"max_motor_turns_s": 40.0}}
+    data: dict = {"geometry": {"wheel_radius_m": 0.05, "track_width_m": 0.30, "gear_ratio": 4.0},
+                  "limits": {"max_motor_turns_s": 40.0}}
     for name, values in sections.items():
         data.setdefault(name, {}).update(values)
     return parse_config(data)

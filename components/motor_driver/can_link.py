@@ -151,12 +151,17 @@ class CanLink:
                 bus.send(message, timeout=self.section.send_timeout_s)
             except (can.CanError, OSError, ValueError) as error:
                 self.send_failures += 1
-                self._fault_pending = f"send failed: {error}"
-                return False
-            self.frames_sent += 1
-            if self._state is LinkState.PROBING:
-                self._mark_up()
-            return True
+                reason = self._fault_pending = f"send failed: {error}"
+                new_fault = self._note_fault(reason)
+                failed = True
+            else:
+                self.frames_sent += 1
+                if self._state is LinkState.PROBING:
+                    self._mark_up()
+                failed = new_fault = False
+        if new_fault:
+            self._log.error("CAN %s: %s; retrying", self.name, reason)
+        return not failed
 
     def send_frames(self, frames: list[oc.Frame]) -> int:
         """Send typed frames in order; stops at the first failure. Returns how many went out."""
@@ -243,14 +248,19 @@ class CanLink:
             self._shutdown(bus)
         self._schedule_reopen(reason)
 
+    def _note_fault(self, reason: str) -> bool:  # with self._lock held
+        """DOWN for `reason`; True when this is a new fault (the link was up, or the first fault)."""
+        new_fault = self._state is LinkState.UP or self._faults == 0
+        self._state = LinkState.DOWN
+        self._detail = reason
+        if new_fault:
+            self._faults += 1
+        return new_fault
+
     def _schedule_reopen(self, reason: str) -> None:
-        """Close-and-retry bookkeeping; a fault is new (counted, logged) when the link was up."""
+        """Close-and-retry bookkeeping; a new fault is counted and logged, a failed reopen is not."""
         with self._lock:
-            new_fault = self._state is LinkState.UP or self._faults == 0
-            self._state = LinkState.DOWN
-            self._detail = reason
-            if new_fault:
-                self._faults += 1
+            new_fault = self._note_fault(reason)
             self._reopen_at = self._clock() + self._backoff
             self._backoff = min(2.0 * self._backoff, self.section.reopen_max_s)
         if new_fault:

@@ -64,10 +64,11 @@ class AxesSection(_Section, frozen=True):
 
 
 class GeometrySection(_Section, frozen=True):
-    wheel_radius_m: Positive = 0.05
-    track_width_m: Positive = 0.30
+    # The defaults are the simulator's robot (sim/config/defaults.toml).
+    wheel_radius_m: Positive = 0.08
+    track_width_m: Positive = 0.40
     # Motor turns per wheel turn (1.0 for hub motors).
-    gear_ratio: Positive = 1.0
+    gear_ratio: Positive = 10.0
 
 
 class LimitsSection(_Section, frozen=True):
@@ -76,7 +77,7 @@ class LimitsSection(_Section, frozen=True):
     max_linear_accel_m_s2: Positive = 1.0
     max_angular_accel_rad_s2: Positive = 4.0
     # At the motor: a (v, ω) that would need more is scaled down, keeping its curvature.
-    max_motor_turns_s: Positive = 10.0
+    max_motor_turns_s: Positive = 20.0
 
 
 class TimingSection(_Section, frozen=True):

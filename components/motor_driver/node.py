@@ -190,15 +190,6 @@ class MotorDriverProcess:
         self.node.close()
 
 
-def configure_arguments(parser: argparse.ArgumentParser) -> None:
-    from interfaces import session
-
-    parser.add_argument("--config", metavar="FILE", help="TOML config (default: the package's default.toml)")
-    parser.add_argument("--robot", help="robot id (overrides robot_id in the config)")
-    parser.add_argument("--log-level", default="INFO")
-    session.add_arguments(parser)
-
-
 def run_from_arguments(args: argparse.Namespace) -> int:
     import msgspec
 
