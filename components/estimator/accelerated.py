@@ -20,10 +20,11 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+from components.estimator import api
 from components.estimator import closed_form as _cf
-from components.estimator.errors import EstimationError, Reason
-from components.estimator.refine import RefinedPose, ReprojectionModel
-from components.estimator.robust import SAMPLE_SIZE, Consensus, draw_samples
+from components.estimator.errors import EstimationError, Reason, Status
+from components.estimator.refine import DEGENERATE_NORMALIZED_DET, make_reprojection_model
+from components.estimator.robust import uniforms_for
 
 try:
     import numba
@@ -36,6 +37,10 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 _TRACE_FLOOR = _cf.WELL_POSED_RELATIVE_TRACE
+_REAL_ROOT_TOLERANCE = _cf.REAL_ROOT_TOLERANCE
+_POLISH_STEPS = _cf.POLISH_STEPS
+_STATIONARY = _cf.STATIONARY_SLOPE
+_POLISH_MAX_STEP = _cf.POLISH_MAX_STEP
 _AMBIGUITY_COST = _cf.AMBIGUITY_RELATIVE_COST
 _AMBIGUITY_SEPARATION = _cf.AMBIGUITY_MIN_SEPARATION
 _MIN_DEPTH = 1e-6
@@ -82,8 +87,9 @@ def _cubic_root_largest(a2: complex, a1: complex, a0: complex) -> complex:
 
 
 @_jit
-def _quartic_real_parts(c1: float, c2: float, c3: float, c4: float, out: FloatArray) -> None:
-    """Real parts of the roots of λ⁴ + 2c₁λ³ + c₂λ² + 2c₃λ + c₄ (paper eq. (lambda)), Newton-polished."""
+def _quartic_real_parts(c1: float, c2: float, c3: float, c4: float, out: FloatArray, real: npt.NDArray[np.bool_]) -> None:
+    """Real parts of the roots of λ⁴ + 2c₁λ³ + c₂λ² + 2c₃λ + c₄ (paper eq. (lambda)), Newton-polished,
+    and which roots count as real (closed_form.REAL_ROOT_TOLERANCE)."""
     a3, a2, a1, a0 = 2.0 * c1, c2, 2.0 * c3, c4
     shift = a3 / 4.0
     p = a2 - 6.0 * shift**2
@@ -94,10 +100,10 @@ def _quartic_real_parts(c1: float, c2: float, c3: float, c4: float, out: FloatAr
     q_over_s = q / s if s != 0.0 else 0j
     d_minus = cmath.sqrt(-2.0 * m - 2.0 * p - 2.0 * q_over_s)
     d_plus = cmath.sqrt(-2.0 * m - 2.0 * p + 2.0 * q_over_s)
-    out[0] = ((s + d_minus) / 2.0).real - shift
-    out[1] = ((s - d_minus) / 2.0).real - shift
-    out[2] = ((-s + d_plus) / 2.0).real - shift
-    out[3] = ((-s - d_plus) / 2.0).real - shift
+    roots = ((s + d_minus) / 2.0, (s - d_minus) / 2.0, (-s + d_plus) / 2.0, (-s - d_plus) / 2.0)
+    for k in range(4):
+        out[k] = roots[k].real - shift
+        real[k] = abs(roots[k].imag) <= _REAL_ROOT_TOLERANCE * (1.0 + abs(out[k]))
     for k in range(4):
         lam = out[k]
         for _ in range(2):
@@ -122,7 +128,8 @@ def _rotation(a1: float, a2: float, a3: float, b1: float, b2: float, rounding_sc
     c3 = trace * det + 2.0 * a2 * b1 * b2 - a3 * b1 * b1 - a1 * b2 * b2
     c4 = det * det - (a3 * b1 - a2 * b2) ** 2 - (a1 * b2 - a2 * b1) ** 2
     lam = np.empty(4)
-    _quartic_real_parts(c1, c2, c3, c4, lam)
+    real = np.empty(4, dtype=np.bool_)
+    _quartic_real_parts(c1, c2, c3, c4, lam, real)
     sins = np.empty(6)
     coss = np.empty(6)
     for k in range(4):
@@ -151,7 +158,7 @@ def _rotation(a1: float, a2: float, a3: float, b1: float, b2: float, rounding_sc
             coss[k] /= norm
         s, c = sins[k], coss[k]
         cost = a1 * s * s + 2.0 * a2 * s * c + a3 * c * c - 2.0 * (b1 * s + b2 * c)
-        if not math.isfinite(cost):
+        if not math.isfinite(cost) or (k < 4 and not real[k]):
             cost = math.inf
         costs[k] = cost
         if cost < best_cost:
@@ -159,11 +166,25 @@ def _rotation(a1: float, a2: float, a3: float, b1: float, b2: float, rounding_sc
             best = k
     if best < 0:
         return False, 0.0, 1.0
+    well_posed = True
     for k in range(6):
         separation = math.hypot(sins[k] - sins[best], coss[k] - coss[best])
-        if separation > _AMBIGUITY_SEPARATION and costs[k] <= best_cost + _AMBIGUITY_COST:
-            return False, sins[best], coss[best]
-    return True, sins[best], coss[best]
+        s, c = sins[k], coss[k]
+        slope = (a1 - a3) * 2.0 * s * c + 2.0 * a2 * (c * c - s * s) - 2.0 * b1 * c + 2.0 * b2 * s
+        if separation > _AMBIGUITY_SEPARATION and costs[k] <= best_cost + _AMBIGUITY_COST and abs(slope) <= _STATIONARY:
+            well_posed = False
+    # closed_form._polish_angle
+    theta = math.atan2(sins[best], coss[best])
+    for _ in range(_POLISH_STEPS):
+        s, c = math.sin(theta), math.cos(theta)
+        s2, c2 = 2.0 * s * c, c * c - s * s
+        slope = (a1 - a3) * s2 + 2.0 * a2 * c2 - 2.0 * b1 * c + 2.0 * b2 * s
+        curvature = 2.0 * (a1 - a3) * c2 - 4.0 * a2 * s2 + 2.0 * b1 * s + 2.0 * b2 * c
+        if curvature > 0.0:
+            step = -slope / curvature
+            if abs(step) < _POLISH_MAX_STEP:
+                theta += step
+    return well_posed, math.sin(theta), math.cos(theta)
 
 
 @_jit
@@ -363,6 +384,33 @@ def _squared_errors(
 
 
 @_jit
+def _samples_from_uniforms(uniforms: FloatArray, pool: npt.NDArray[np.int64], out: npt.NDArray[np.int64]) -> None:
+    """robust.samples_from_uniforms."""
+    size = pool.shape[0]
+    count, sample_size = uniforms.shape
+    earlier = np.empty(sample_size, dtype=np.int64)
+    for row in range(count):
+        for k in range(sample_size):
+            draw = min(int(uniforms[row, k] * (size - k)), size - k - 1)
+            # Earlier picks, sorted (k ≤ 2: insertion sort).
+            for j in range(k):
+                earlier[j] = out[row, j]
+            for a in range(1, k):
+                value = earlier[a]
+                b = a - 1
+                while b >= 0 and earlier[b] > value:
+                    earlier[b + 1] = earlier[b]
+                    b -= 1
+                earlier[b + 1] = value
+            for j in range(k):
+                if draw >= earlier[j]:
+                    draw += 1
+            out[row, k] = draw
+        for k in range(sample_size):
+            out[row, k] = pool[out[row, k]]
+
+
+@_jit
 def _consensus(
     points_ref: FloatArray, observed: FloatArray, weights: FloatArray,
     xs: FloatArray, ys: FloatArray, depth: FloatArray, x: FloatArray, y: FloatArray,
@@ -405,57 +453,260 @@ def _consensus(
     return found, best_theta, best_tx, best_ty, tried, needed
 
 
-def closed_form(reference, x_cur: FloatArray, y_cur: FloatArray, mask: BoolArray) -> tuple[float, float, float]:  # noqa: ANN001
-    """closed_form.closed_form_pose on the points in `mask`; raises EstimationError as it does."""
-    idx = np.flatnonzero(mask)
-    if len(idx) < _cf.MIN_POINTS:
-        raise EstimationError(Reason.TOO_FEW_POINTS, f"the closed form needs {_cf.MIN_POINTS} points, got {len(idx)}")
-    ok, theta, t_x, t_y = _closed_form(reference.x, reference.y, reference.depth, x_cur, y_cur, idx)
-    if not ok:
-        raise EstimationError(Reason.DEGENERATE_GEOMETRY, "the pair constraints do not determine θ (two equally good solutions)")
-    return theta, t_x, t_y
+# Method codes of _estimate.
+CLOSED_FORM, REFINED, ROBUST = 0, 1, 2
+# Result codes of _estimate, mapped to Reason by `estimate`.
+R_OK, R_NON_FINITE, R_TOO_FEW, R_NEAR_HEIGHT, R_AMBIGUOUS, R_BEHIND, R_SINGULAR, R_NO_CONSENSUS, R_NUMERICAL = range(9)
+# Flag bits of _estimate: the values of errors.Status.
+F_EXCLUDED = int(Status.POINTS_EXCLUDED_FROM_CLOSED_FORM)
+F_NOT_CONVERGED = int(Status.NOT_CONVERGED)
+F_RANSAC_LIMIT = int(Status.RANSAC_ITERATION_LIMIT)
+F_WEAK = int(Status.WEAKLY_DETERMINED)
 
 
-def refine(
-    model: ReprojectionModel, theta: float, t_x: float, t_y: float, mask: BoolArray | None, max_iterations: int
-) -> RefinedPose:
-    """refine.refine_pose with its default tolerances."""
-    if mask is None:
-        mask = np.ones(model.n, dtype=bool)
-    h = np.empty((3, 3))
-    status, theta, t_x, t_y, cost, iterations, converged = _refine(
-        model.points_ref, model.observed, model.weights, mask, float(theta), float(t_x), float(t_y), int(max_iterations), h
+@_jit
+def _normalized_det(h: FloatArray) -> float:
+    diagonal = h[0, 0] * h[1, 1] * h[2, 2]
+    if not diagonal > 0.0:
+        return 0.0
+    det = (
+        h[0, 0] * (h[1, 1] * h[2, 2] - h[1, 2] * h[1, 2])
+        - h[0, 1] * (h[0, 1] * h[2, 2] - h[1, 2] * h[0, 2])
+        + h[0, 2] * (h[0, 1] * h[1, 2] - h[1, 1] * h[0, 2])
     )
-    if status == _BEHIND_CAMERA:
-        raise EstimationError(Reason.DEGENERATE_GEOMETRY, "the starting pose puts points at or behind the camera")
-    if status == _SINGULAR:
-        raise EstimationError(Reason.DEGENERATE_GEOMETRY, "the Fisher information is singular: the pose is not determined")
-    return RefinedPose(theta, t_x, t_y, h, cost, int(np.count_nonzero(mask)), iterations, converged)
+    return det / diagonal
 
 
-def find_consensus(
-    model: ReprojectionModel,
-    reference,  # noqa: ANN001 - api.ReferencePoints (not imported: api imports this module)
-    x_cur: FloatArray,
-    y_cur: FloatArray,
-    sample_pool: npt.NDArray[np.int64],
+@_jit
+def _estimate(
+    method: int, xs: FloatArray, ys: FloatArray, depth: FloatArray, points_ref: FloatArray,
+    current: FloatArray, is_pixels: bool, cx: float, cy: float, observed: FloatArray,
+    weights: FloatArray, fy: float, min_abs_y: float, max_iterations: int,
+    uniforms: FloatArray, tau2: float, log_failure: float, sigma2: float, want_covariance: bool,
+    weak_det: float, degenerate_det: float, fd_step: float, fx: float,
+    covariance_out: FloatArray, inliers_out: npt.NDArray[np.bool_],
+):  # noqa: ANN202
+    """api.estimate_pose's numpy path in one call: (code, θ, t_x, t_y, cost, n_used, iterations, hypotheses, flags)."""
+    n = xs.shape[0]
+    for i in range(n):
+        u, v = current[i, 0], current[i, 1]
+        if not (math.isfinite(u) and math.isfinite(v)):
+            return R_NON_FINITE, 0.0, 0.0, 0.0, 0.0, 0, 0, 0, 0
+        if is_pixels:
+            observed[i, 0] = (u - cx) / fx
+            observed[i, 1] = (v - cy) / fy
+        else:
+            observed[i, 0] = u
+            observed[i, 1] = v
+    if n < 3:
+        return R_TOO_FEW, 0.0, 0.0, 0.0, 0.0, 0, 0, 0, 0
+    x = observed[:, 0]
+    y = observed[:, 1]
+    usable = np.empty(n, dtype=np.bool_)
+    n_usable = 0
+    for i in range(n):
+        usable[i] = abs(ys[i]) >= min_abs_y and abs(y[i]) >= min_abs_y and ys[i] * y[i] > 0.0
+        n_usable += usable[i]
+    flags = 0 if n_usable == n else F_EXCLUDED
+    if n_usable < 3:
+        return R_NEAR_HEIGHT, 0.0, 0.0, 0.0, 0.0, n_usable, 0, 0, flags
+    pool = np.empty(n_usable, dtype=np.int64)
+    k = 0
+    for i in range(n):
+        if usable[i]:
+            pool[k] = i
+            k += 1
+    errors = np.empty(n)
+    h = np.empty((3, 3))
+
+    if method == CLOSED_FORM:
+        ok, theta, t_x, t_y = _closed_form(xs, ys, depth, x, y, pool)
+        if not ok:
+            return R_AMBIGUOUS, 0.0, 0.0, 0.0, 0.0, n_usable, 0, 0, flags
+        _squared_errors(points_ref, observed, weights, theta, t_x, t_y, errors)
+        cost = 0.0
+        for i in range(n):
+            cost += errors[i]
+            inliers_out[i] = True
+        if not math.isfinite(cost):
+            return R_BEHIND, 0.0, 0.0, 0.0, 0.0, n, 0, 0, flags
+        if want_covariance:
+            # api._closed_form_covariance: forward differences over every usable observed coordinate.
+            s2 = sigma2 if sigma2 >= 0.0 else cost / max(2 * n - 3, 1)
+            for a in range(3):
+                for b in range(3):
+                    covariance_out[a, b] = 0.0
+            for j in pool:
+                for coordinate in range(2):
+                    saved = observed[j, coordinate]
+                    observed[j, coordinate] = saved + fd_step
+                    ok2, th2, tx2, ty2 = _closed_form(xs, ys, depth, x, y, pool)
+                    observed[j, coordinate] = saved
+                    if not ok2:
+                        return R_NUMERICAL, 0.0, 0.0, 0.0, 0.0, n, 0, 0, flags
+                    dth = math.atan2(math.sin(th2 - theta), math.cos(th2 - theta))
+                    jac = (dth / fd_step, (tx2 - t_x) / fd_step, (ty2 - t_y) / fd_step)
+                    focal = fx if coordinate == 0 else fy
+                    for a in range(3):
+                        for b in range(3):
+                            covariance_out[a, b] += s2 * jac[a] * jac[b] / (focal * focal)
+        return R_OK, theta, t_x, t_y, cost, n, 0, 0, flags
+
+    hypotheses = 0
+    if method == REFINED:
+        ok, theta, t_x, t_y = _closed_form(xs, ys, depth, x, y, pool)
+        if not ok:
+            return R_AMBIGUOUS, 0.0, 0.0, 0.0, 0.0, n_usable, 0, 0, flags
+        for i in range(n):
+            inliers_out[i] = True
+        status, theta, t_x, t_y, cost, iterations, converged = _refine(
+            points_ref, observed, weights, inliers_out, theta, t_x, t_y, max_iterations, h
+        )
+        if status == _BEHIND_CAMERA:
+            return R_BEHIND, 0.0, 0.0, 0.0, 0.0, n, iterations, 0, flags
+        if status == _SINGULAR:
+            return R_SINGULAR, 0.0, 0.0, 0.0, 0.0, n, iterations, 0, flags
+    else:
+        samples = np.empty(uniforms.shape, dtype=np.int64)
+        _samples_from_uniforms(uniforms, pool, samples)
+        found, theta, t_x, t_y, tried, needed = _consensus(
+            points_ref, observed, weights, xs, ys, depth, x, y, samples, tau2, log_failure, inliers_out
+        )
+        hypotheses = tried
+        n_in = 0
+        for i in range(n):
+            n_in += inliers_out[i]
+        if not found or n_in < 3:
+            return R_NO_CONSENSUS, 0.0, 0.0, 0.0, 0.0, n_in, 0, hypotheses, flags
+        if tried < needed:
+            flags |= F_RANSAC_LIMIT
+        seed_count = 0
+        for i in range(n):
+            seed_count += inliers_out[i] and usable[i]
+        if seed_count >= 3:
+            seed = np.empty(seed_count, dtype=np.int64)
+            k = 0
+            for i in range(n):
+                if inliers_out[i] and usable[i]:
+                    seed[k] = i
+                    k += 1
+            ok, th2, tx2, ty2 = _closed_form(xs, ys, depth, x, y, seed)
+            if ok:
+                theta, t_x, t_y = th2, tx2, ty2
+        iterations = 0
+        reselected = np.empty(n, dtype=np.bool_)
+        for round_ in range(3):
+            status, theta, t_x, t_y, cost, its, converged = _refine(
+                points_ref, observed, weights, inliers_out, theta, t_x, t_y, max_iterations, h
+            )
+            iterations += its
+            if status == _BEHIND_CAMERA:
+                return R_BEHIND, 0.0, 0.0, 0.0, 0.0, n_in, iterations, hypotheses, flags
+            if status == _SINGULAR:
+                return R_SINGULAR, 0.0, 0.0, 0.0, 0.0, n_in, iterations, hypotheses, flags
+            _squared_errors(points_ref, observed, weights, theta, t_x, t_y, errors)
+            same = True
+            count = 0
+            for i in range(n):
+                reselected[i] = errors[i] < tau2
+                count += reselected[i]
+                if reselected[i] != inliers_out[i]:
+                    same = False
+            if round_ == 2 or same or count <= 3:
+                break
+            inliers_out[:] = reselected
+    n_used = 0
+    for i in range(n):
+        n_used += inliers_out[i]
+    if not converged:
+        flags |= F_NOT_CONVERGED
+    det = _normalized_det(h)
+    if det < degenerate_det:
+        return R_SINGULAR, 0.0, 0.0, 0.0, 0.0, n_used, iterations, hypotheses, flags
+    if det < weak_det:
+        flags |= F_WEAK
+    if want_covariance:
+        s2 = sigma2 if sigma2 >= 0.0 else cost / max(2 * n_used - 3, 1)
+        for column in range(3):
+            ok, c0, c1, c2 = _solve3(h, 0.0, 1.0 if column == 0 else 0.0, 1.0 if column == 1 else 0.0,
+                                     1.0 if column == 2 else 0.0)
+            if not ok:
+                return R_SINGULAR, 0.0, 0.0, 0.0, 0.0, n_used, iterations, hypotheses, flags
+            covariance_out[0, column] = s2 * c0
+            covariance_out[1, column] = s2 * c1
+            covariance_out[2, column] = s2 * c2
+        for a in range(3):
+            for b in range(a):
+                mean = 0.5 * (covariance_out[a, b] + covariance_out[b, a])
+                covariance_out[a, b] = mean
+                covariance_out[b, a] = mean
+    return R_OK, theta, t_x, t_y, cost, n_used, iterations, hypotheses, flags
+
+
+_NO_UNIFORMS = np.zeros((0, 3))
+
+
+def estimate(
+    reference,  # noqa: ANN001 - api.ReferencePoints (api imports this module)
+    current: FloatArray,
+    camera,  # noqa: ANN001 - PinholeCamera
     *,
-    threshold_px: float,
+    units: str,
+    method_code: int,
+    method: str,
+    sigma_px: float | None,
+    with_covariance: bool,
+    inlier_threshold_px: float,
     confidence: float,
     max_hypotheses: int,
-    rng: np.random.Generator,
-) -> Consensus:
-    """robust.find_consensus: the same samples from the same Generator, the same choice."""
-    if len(sample_pool) < SAMPLE_SIZE:
-        raise EstimationError(
-            Reason.TOO_FEW_POINTS, f"{len(sample_pool)} points usable by the closed form; RANSAC samples {SAMPLE_SIZE}"
-        )
-    samples = draw_samples(rng, sample_pool, max_hypotheses)
-    inliers = np.zeros(model.n, dtype=bool)
-    found, theta, t_x, t_y, tried, needed = _consensus(
-        model.points_ref, model.observed, model.weights, reference.x, reference.y, reference.depth, x_cur, y_cur,
-        samples, threshold_px * threshold_px, math.log(1.0 - confidence), inliers,
+    max_iterations: int,
+    min_height_px: float,
+    rng: np.random.Generator | int | None,
+):  # noqa: ANN202 - returns api.PoseEstimate
+    """api.estimate_pose through the `_estimate` kernel; the same checks, results and errors."""
+    n = len(reference)
+    is_pixels = units == "px"
+    if camera.has_distortion:
+        if not np.isfinite(current).all():
+            raise EstimationError(Reason.NON_FINITE, "current points contain NaN or inf")
+        current = api.observed_normalized(current, camera, units)
+        is_pixels = False
+        weights = make_reprojection_model(reference.points, current, camera).weights
+    else:
+        weights = np.array([[camera.fx * camera.fx, 0.0, camera.fy * camera.fy]])
+    observed = np.empty((n, 2))
+    uniforms = uniforms_for(rng, max_hypotheses) if method_code == ROBUST else _NO_UNIFORMS
+    covariance = np.zeros((3, 3))
+    inliers = np.zeros(n, dtype=bool)
+    code, theta, t_x, t_y, cost, n_used, iterations, hypotheses, flags = _estimate(
+        method_code, reference.x, reference.y, reference.depth, reference.points,
+        current, is_pixels, camera.cx, camera.cy, observed, weights,
+        camera.fy, min_height_px / camera.fy, max_iterations, uniforms, inlier_threshold_px**2,
+        math.log(1.0 - confidence), -1.0 if sigma_px is None else float(sigma_px) ** 2, with_covariance,
+        api.WEAKLY_DETERMINED_NORMALIZED_DET, DEGENERATE_NORMALIZED_DET, api.CLOSED_FORM_FD_STEP, camera.fx,
+        covariance, inliers,
     )
-    if not found or np.count_nonzero(inliers) < SAMPLE_SIZE:
-        raise EstimationError(Reason.NO_CONSENSUS, f"no pose fits {SAMPLE_SIZE} or more points within {threshold_px} px")
-    return Consensus(theta, t_x, t_y, inliers, int(tried), bool(tried >= needed))
+    if code != R_OK:
+        raise _error(code, n_used, n, min_height_px, inlier_threshold_px)
+    return api.make_estimate(
+        theta, t_x, t_y, covariance if with_covariance else None, inliers, cost, iterations, hypotheses,
+        Status(flags), method, n_used,
+    )
+
+
+def _error(code: int, count: int, n: int, min_height_px: float, threshold_px: float) -> EstimationError:
+    if code == R_NON_FINITE:
+        return EstimationError(Reason.NON_FINITE, "current points contain NaN or inf")
+    if code == R_TOO_FEW:
+        return EstimationError(Reason.TOO_FEW_POINTS, f"need at least {_cf.MIN_POINTS} points, got {n}")
+    if code == R_NEAR_HEIGHT:
+        return api.near_camera_height_error(count, n, min_height_px)
+    if code == R_AMBIGUOUS:
+        return EstimationError(Reason.DEGENERATE_GEOMETRY, "the pair constraints do not determine θ (two equally good solutions)")
+    if code == R_BEHIND:
+        return EstimationError(Reason.DEGENERATE_GEOMETRY, "the pose puts points at or behind the camera")
+    if code == R_SINGULAR:
+        return api.singular_information_error()
+    if code == R_NO_CONSENSUS:
+        return EstimationError(Reason.NO_CONSENSUS, f"no pose fits 3 or more points within {threshold_px} px")
+    return EstimationError(Reason.NUMERICAL_FAILURE, "a non-finite intermediate result")

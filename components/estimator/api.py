@@ -39,7 +39,7 @@ from components.estimator.refine import (
     refine_pose,
     squared_errors_px,
 )
-from components.estimator.robust import SAMPLE_SIZE, find_consensus
+from components.estimator.robust import SAMPLE_SIZE, find_consensus, uniforms_for
 from interfaces.frames import RelativePose
 
 FloatArray = npt.NDArray[np.float64]
@@ -48,6 +48,7 @@ Method = Literal["robust", "refined", "closed_form"]
 Backend = Literal["auto", "numpy", "numba"]
 
 WEAKLY_DETERMINED_NORMALIZED_DET = 1e-6
+CLOSED_FORM_FD_STEP = 1e-7  # normalised units (≈ 6e-5 px at f = 600 px)
 
 
 def _readonly(array: npt.ArrayLike) -> FloatArray:
@@ -142,31 +143,39 @@ class PoseEstimate:
         return int(np.count_nonzero(self.inliers))
 
 
-def _backend_module(backend: Backend):  # noqa: ANN202 - returns a module
+_AUTO_BACKEND: list = []  # the module "auto" resolves to, found on first use
+
+
+def _accelerator(backend: Backend):  # noqa: ANN202 - the accelerated module, or None for numpy
     if backend == "numpy":
         return None
-    try:
-        from components.estimator import accelerated
-    except ImportError:
-        if backend == "numba":
-            raise
-        return None
-    if backend == "auto" and os.environ.get("OBJSERVO_ESTIMATOR_BACKEND", "") == "numpy":
-        return None
-    return accelerated if accelerated.AVAILABLE or backend == "numba" else None
+    if backend == "auto" and _AUTO_BACKEND:
+        return _AUTO_BACKEND[0]
+    from components.estimator import accelerated
+
+    if backend == "numba":
+        if not accelerated.AVAILABLE:
+            raise ImportError("backend='numba' needs the numba package")
+        return accelerated
+    chosen = accelerated if accelerated.AVAILABLE and os.environ.get("OBJSERVO_ESTIMATOR_BACKEND", "") != "numpy" else None
+    _AUTO_BACKEND.append(chosen)
+    return chosen
 
 
-def _observed_normalized(current: npt.ArrayLike, camera: PinholeCamera, units: str, n: int) -> FloatArray:
+def _current_array(current: npt.ArrayLike, n: int) -> FloatArray:
     xy = np.asarray(current, dtype=float)
     if xy.ndim != 2 or xy.shape[1] != 2 or xy.shape[0] != n:
         raise EstimationError(Reason.SHAPE_MISMATCH, f"current points must be ({n}, 2) to match the reference, got {xy.shape}")
-    if not np.isfinite(xy).all():
-        raise EstimationError(Reason.NON_FINITE, "current points contain NaN or inf")
+    return xy
+
+
+def observed_normalized(current: FloatArray, camera: PinholeCamera, units: str) -> FloatArray:
+    """The current points in normalised coordinates, (N, 2), a new array."""
     if units == "px":
-        return normalize_pixels(camera, xy)
-    if units == "normalized":
-        return xy
-    raise ValueError(f"units must be 'px' or 'normalized', got {units!r}")
+        if camera.has_distortion:
+            return normalize_pixels(camera, current)
+        return (current - (camera.cx, camera.cy)) * (1.0 / camera.fx, 1.0 / camera.fy)
+    return np.array(current, dtype=float)
 
 
 def closed_form_usable(reference: ReferencePoints, observed: FloatArray, camera: PinholeCamera, min_height_px: float) -> BoolArray:
@@ -188,7 +197,7 @@ def _closed_form_covariance(
     xs, ys, depth = reference.x[idx], reference.y[idx], reference.depth[idx]
     base = observed[idx]
     n = len(idx)
-    step = 1e-7
+    step = CLOSED_FORM_FD_STEP
     perturbed = np.repeat(base[None], 2 * n + 1, axis=0)
     rows = np.arange(2 * n)
     perturbed[rows, rows // 2, rows % 2] += step
@@ -240,9 +249,13 @@ def estimate_pose(
             inliers at the refined pose until they stop changing (≤ 3 rounds).
     sigma_px: pixel noise for the covariance; None estimates it from the
         residuals (ΣeᵀWe / (2n − 3)).
-    rng: seed or Generator for RANSAC's samples (default 0: reproducible).
-    backend: "numba" kernels when installed ("auto"), or plain "numpy";
-        they agree to rounding.
+    with_covariance: False skips it (covariance None); it costs O(N²) for
+        "closed_form" (finite differences) and next to nothing otherwise.
+    rng: seed or Generator for RANSAC's samples (default 0: reproducible;
+        the random numbers of an integer seed are computed once and cached).
+    backend: "numba" kernels (accelerated.py) when installed ("auto", unless
+        OBJSERVO_ESTIMATOR_BACKEND=numpy), or plain "numpy"; they agree to
+        rounding.
 
     Raises EstimationError (a ValueError; `.reason` says why) for mismatched
     shapes, non-finite values, non-positive depths, too few usable points,
@@ -250,33 +263,40 @@ def estimate_pose(
     all points on one 3-D line), or no consensus.  A returned estimate is
     always finite.
     """
-    if method not in ("robust", "refined", "closed_form"):
+    if method not in _METHOD_CODES:
         raise ValueError(f"method must be 'robust', 'refined' or 'closed_form', got {method!r}")
+    if units not in ("px", "normalized"):
+        raise ValueError(f"units must be 'px' or 'normalized', got {units!r}")
     n = len(reference)
-    observed = _observed_normalized(current, camera, units, n)
+    xy = _current_array(current, n)
+    fast = _accelerator(backend)
+    if fast is not None:
+        return fast.estimate(
+            reference, xy, camera, units=units, method_code=_METHOD_CODES[method], method=method,
+            sigma_px=sigma_px, with_covariance=with_covariance, inlier_threshold_px=inlier_threshold_px,
+            confidence=confidence, max_hypotheses=max_hypotheses, max_iterations=max_iterations,
+            min_height_px=min_height_px, rng=rng,
+        )
+    if not np.isfinite(xy).all():
+        raise EstimationError(Reason.NON_FINITE, "current points contain NaN or inf")
     if n < closed_form.MIN_POINTS:
         raise EstimationError(Reason.TOO_FEW_POINTS, f"need at least {closed_form.MIN_POINTS} points, got {n}")
+    observed = observed_normalized(xy, camera, units)
     usable = closed_form_usable(reference, observed, camera, min_height_px)
     n_usable = int(np.count_nonzero(usable))
     status = Status.OK if n_usable == n else Status.POINTS_EXCLUDED_FROM_CLOSED_FORM
     if n_usable < closed_form.MIN_POINTS:
-        raise EstimationError(
-            Reason.NEAR_CAMERA_HEIGHT,
-            f"only {n_usable} of {n} points are {min_height_px} px or more from the camera's height (y = 0)",
-        )
-    fast = _backend_module(backend)
+        raise near_camera_height_error(n_usable, n, min_height_px)
     x_cur, y_cur = observed[:, 0], observed[:, 1]
 
     def solve_closed_form(mask: BoolArray) -> tuple[float, float, float]:
-        if fast is not None:
-            return fast.closed_form(reference, x_cur, y_cur, mask)
         idx = np.flatnonzero(mask)
         pose = closed_form.closed_form_pose(reference.x[idx], reference.y[idx], reference.depth[idx], x_cur[idx], y_cur[idx])
         return pose.theta, pose.t_x, pose.t_y
 
+    model = make_reprojection_model(reference.points, observed, camera)
     if method == "closed_form":
         theta, t_x, t_y = solve_closed_form(usable)
-        model = make_reprojection_model(reference.points, observed, camera)
         errors = squared_errors_px(model, theta, t_x, t_y)
         if not np.isfinite(errors).all():
             raise EstimationError(Reason.DEGENERATE_GEOMETRY, "the closed-form pose puts points at or behind the camera")
@@ -285,13 +305,9 @@ def estimate_pose(
         if with_covariance:
             sigma2 = sigma_px**2 if sigma_px is not None else cost / max(2 * n - 3, 1)
             covariance = _closed_form_covariance(reference, observed, usable, camera, sigma2)
-        return _finish(theta, t_x, t_y, covariance, np.ones(n, dtype=bool), cost, 0, 0, status, method)
-
-    model = make_reprojection_model(reference.points, observed, camera)
+        return make_estimate(theta, t_x, t_y, covariance, np.ones(n, dtype=bool), cost, 0, 0, status, method)
 
     def refine(theta: float, t_x: float, t_y: float, mask: BoolArray | None) -> RefinedPose:
-        if fast is not None:
-            return fast.refine(model, theta, t_x, t_y, mask, max_iterations)
         return refine_pose(model, theta, t_x, t_y, mask=mask, max_iterations=max_iterations)
 
     hypotheses = 0
@@ -300,18 +316,10 @@ def estimate_pose(
         inliers = np.ones(n, dtype=bool)
         iterations = refined.iterations
     else:
-        generator = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-        pool = np.flatnonzero(usable)
-        if fast is not None:
-            consensus = fast.find_consensus(
-                model, reference, x_cur, y_cur, pool,
-                threshold_px=inlier_threshold_px, confidence=confidence, max_hypotheses=max_hypotheses, rng=generator,
-            )
-        else:
-            consensus = find_consensus(
-                model, reference.x, reference.y, reference.depth, x_cur, y_cur, pool,
-                threshold_px=inlier_threshold_px, confidence=confidence, max_hypotheses=max_hypotheses, rng=generator,
-            )
+        consensus = find_consensus(
+            model, reference.x, reference.y, reference.depth, x_cur, y_cur, np.flatnonzero(usable),
+            threshold_px=inlier_threshold_px, confidence=confidence, uniforms=uniforms_for(rng, max_hypotheses),
+        )
         hypotheses = consensus.hypotheses
         if not consensus.reached_confidence:
             status |= Status.RANSAC_ITERATION_LIMIT
@@ -338,7 +346,7 @@ def estimate_pose(
     h = refined.information
     det = normalized_determinant(h)
     if det < DEGENERATE_NORMALIZED_DET:
-        raise EstimationError(Reason.DEGENERATE_GEOMETRY, "the Fisher information is singular: the pose is not determined")
+        raise singular_information_error()
     if det < WEAKLY_DETERMINED_NORMALIZED_DET:
         status |= Status.WEAKLY_DETERMINED
     covariance = None
@@ -346,12 +354,26 @@ def estimate_pose(
         dof = max(2 * refined.n_points - 3, 1)
         sigma2 = sigma_px**2 if sigma_px is not None else refined.cost_px2 / dof
         covariance = sigma2 * inverse_symmetric3(h)
-    return _finish(
+    return make_estimate(
         refined.theta, refined.t_x, refined.t_y, covariance, inliers, refined.cost_px2, iterations, hypotheses, status, method
     )
 
 
-def _finish(
+_METHOD_CODES = {"closed_form": 0, "refined": 1, "robust": 2}
+
+
+def near_camera_height_error(n_usable: int, n: int, min_height_px: float) -> EstimationError:
+    return EstimationError(
+        Reason.NEAR_CAMERA_HEIGHT,
+        f"only {n_usable} of {n} points are {min_height_px} px or more from the camera's height (y = 0)",
+    )
+
+
+def singular_information_error() -> EstimationError:
+    return EstimationError(Reason.DEGENERATE_GEOMETRY, "the Fisher information is singular: the pose is not determined")
+
+
+def make_estimate(
     theta: float,
     t_x: float,
     t_y: float,
@@ -362,16 +384,21 @@ def _finish(
     hypotheses: int,
     status: Status,
     method: str,
+    n_used: int | None = None,
 ) -> PoseEstimate:
-    n_used = max(int(np.count_nonzero(inliers)), 1)
-    rms = math.sqrt(max(cost_px2, 0.0) / n_used)
+    """The PoseEstimate, after the last check that nothing non-finite leaves the estimator.
+
+    Takes ownership of `covariance` and `inliers` (they are made read-only).
+    """
+    if n_used is None:
+        n_used = int(np.count_nonzero(inliers))
+    rms = math.sqrt(max(cost_px2, 0.0) / max(n_used, 1))
     theta = math.atan2(math.sin(theta), math.cos(theta))
-    values = [theta, t_x, t_y, rms]
-    if not all(math.isfinite(v) for v in values) or (covariance is not None and not np.isfinite(covariance).all()):
-        raise EstimationError(Reason.NUMERICAL_FAILURE, f"non-finite estimate {values}")
+    if not (math.isfinite(theta) and math.isfinite(t_x) and math.isfinite(t_y) and math.isfinite(rms)) or (
+        covariance is not None and not np.isfinite(covariance).all()
+    ):
+        raise EstimationError(Reason.NUMERICAL_FAILURE, f"non-finite estimate {(theta, t_x, t_y, rms)}")
     if covariance is not None:
-        covariance = np.array(covariance, dtype=float)
         covariance.flags.writeable = False
-    inliers = np.array(inliers, dtype=bool)
     inliers.flags.writeable = False
     return PoseEstimate(theta, t_x, t_y, covariance, inliers, rms, iterations, hypotheses, status, method)

@@ -240,9 +240,9 @@ def _polish_roots(lam: FloatArray, c1: FloatArray, c2: FloatArray, c3: FloatArra
 WELL_POSED_RELATIVE_TRACE = 1e-9
 """ã1 + ã3 below this fraction of (tr S)² is rounding noise of the O(N) sums
 (e.g. all points on one vertical line, where every a_ij, b_ij, c_ij is 0)."""
-AMBIGUITY_RELATIVE_COST = 1e-10
+AMBIGUITY_RELATIVE_COST = 1e-12
 AMBIGUITY_MIN_SEPARATION = 1e-4
-"""Two candidates farther apart than this on the unit circle whose costs differ
+"""Two stationary points farther apart than this on the unit circle whose costs differ
 by less than AMBIGUITY_RELATIVE_COST·(ã1 + ã3) are two equally good answers:
 θ is not determined.  That happens when every pair constraint (a_ij, b_ij) is
 parallel (ã1ã3 = ã2²) and the line they define cuts the circle twice — e.g.
@@ -273,17 +273,26 @@ def _hard_case_candidates(a1: FloatArray, a2: FloatArray, a3: FloatArray, b1: Fl
     return np.stack((plus, minus), axis=-2)
 
 
+REAL_ROOT_TOLERANCE = 1e-5
+"""A root of eq. (lambda) counts as real when |Im λ| ≤ this·(1 + |Re λ|) (normalised
+sums).  Ferrari's method gives real roots to ~1e-12 and near-double ones to
+~1e-8; the real part of a truly complex root is no stationary point, and
+Newton steps from it can stop just short of a real root, where a candidate 1e-7
+rad off ties the true minimum in cost to rounding — so complex roots are not
+candidates.  A triple root (the goal pose itself) may come out with |Im| up
+to ~1e-5 and be dropped: it is the hard case, covered by its own candidates."""
+
+
 def rotation_from_sums(sums: PairSums) -> RotationSolution:
     """(sinθ, cosθ) by paper eqs. (lambda) and (sincos2), at the root of least cost Φ.
 
     The sums are first divided by ã1 + ã3 (which scales λ alike and leaves
     (sincos2) unchanged) so the quartic's coefficients are of order one.
-    Candidates: (sincos2) at the real parts of all four roots, projected onto
-    the unit circle, plus the two hard-case points (`_hard_case_candidates`)
-    for when (sincos2) is 0/0.  The least cost Φ wins.  Every candidate is a
-    point of the circle and the minimum of Φ on the circle is one of them (a
-    stationary point: a real root, or the hard case), so spurious candidates
-    from complex roots can never win against it.
+    Candidates: (sincos2) at every real root (REAL_ROOT_TOLERANCE), Newton-
+    polished and projected onto the unit circle, plus the two hard-case points
+    (`_hard_case_candidates`) for when (sincos2) is 0/0.  The least cost Φ
+    wins: the minimum of Φ on the circle is a stationary point, so it is one of
+    them (the largest real root, or the hard case).
     """
     a1, a2, a3, b1, b2, rounding_scale = (np.asarray(v, dtype=float) for v in sums)
     scale = a1 + a3
@@ -292,7 +301,9 @@ def rotation_from_sums(sums: PairSums) -> RotationSolution:
     a1n, a2n, a3n, b1n, b2n = a1 / scale, a2 / scale, a3 / scale, b1 / scale, b2 / scale
 
     c1, c2, c3, c4 = quartic_coefficients(PairSums(a1n, a2n, a3n, b1n, b2n, rounding_scale))
-    lam = _polish_roots(quartic_roots(c1, c2, c3, c4).real, c1, c2, c3, c4)
+    roots = quartic_roots(c1, c2, c3, c4)
+    real_root = np.abs(roots.imag) <= REAL_ROOT_TOLERANCE * (1.0 + np.abs(roots.real))
+    lam = _polish_roots(roots.real, c1, c2, c3, c4)
 
     # Paper eq. (sincos2) at each candidate λ (last axis: the four roots).
     a1c, a2c, a3c, b1c, b2c = (v[..., None] for v in (a1n, a2n, a3n, b1n, b2n))
@@ -310,7 +321,8 @@ def rotation_from_sums(sums: PairSums) -> RotationSolution:
     norm = np.where(norm > 0.0, norm, 1.0)
     sin_t, cos_t = sin_t / norm, cos_t / norm
     cost = a1c * sin_t**2 + 2.0 * a2c * sin_t * cos_t + a3c * cos_t**2 - 2.0 * (b1c * sin_t + b2c * cos_t)
-    cost = np.where(np.isfinite(cost), cost, np.inf)
+    usable = np.concatenate((real_root, np.ones(real_root.shape[:-1] + (2,), dtype=bool)), axis=-1)
+    cost = np.where(np.isfinite(cost) & usable, cost, np.inf)
     best = np.argmin(cost, axis=-1)[..., None]
 
     def pick(values: FloatArray) -> FloatArray:
@@ -318,9 +330,53 @@ def rotation_from_sums(sums: PairSums) -> RotationSolution:
 
     best_sin, best_cos, best_cost = pick(sin_t), pick(cos_t), pick(cost)
     separation = np.hypot(sin_t - best_sin[..., None], cos_t - best_cos[..., None])
-    rival = (separation > AMBIGUITY_MIN_SEPARATION) & (cost <= best_cost[..., None] + AMBIGUITY_RELATIVE_COST)
+    # Rivals: other stationary points of Φ on the circle, as good as the best.
+    rival = (
+        (separation > AMBIGUITY_MIN_SEPARATION)
+        & (cost <= best_cost[..., None] + AMBIGUITY_RELATIVE_COST)
+        & (np.abs(_slope(sin_t, cos_t, a1c, a2c, a3c, b1c, b2c)) <= STATIONARY_SLOPE)
+    )
     well_posed = positive & np.isfinite(best_cost) & ~rival.any(axis=-1)
+    best_sin, best_cos = _polish_angle(best_sin, best_cos, a1n, a2n, a3n, b1n, b2n)
     return RotationSolution(best_sin, best_cos, pick(lam) * scale, best_cost * scale, well_posed)
+
+
+STATIONARY_SLOPE = 1e-9
+"""|Φ'(θ)| (normalised sums) below which a candidate is a stationary point: every
+root candidate, and a hard-case candidate only when b̃ ⊥ e₁ indeed (e.g. the two
+solutions of an exactly rank-1 H, which both have λ = −μ₁ = 0)."""
+
+
+def _slope(s: FloatArray, c: FloatArray, a1: FloatArray, a2: FloatArray, a3: FloatArray, b1: FloatArray, b2: FloatArray) -> FloatArray:
+    """Φ'(θ) at (sinθ, cosθ) = (s, c)."""
+    return (a1 - a3) * 2.0 * s * c + 2.0 * a2 * (c * c - s * s) - 2.0 * b1 * c + 2.0 * b2 * s
+
+
+POLISH_STEPS = 3
+POLISH_MAX_STEP = 1e-2
+
+
+def _polish_angle(
+    sin_t: FloatArray, cos_t: FloatArray, a1: FloatArray, a2: FloatArray, a3: FloatArray, b1: FloatArray, b2: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Newton steps on Φ(θ) from the chosen candidate, to the exact stationary point.
+
+    Φ is flat where ã1ã3 − ã2² is small: a candidate 1e-7 rad off (a root
+    Newton-polished short of convergence) then ties the minimum in cost to
+    rounding.  Φ'(θ) = (ã1 − ã3)·sin2θ + 2ã2·cos2θ − 2b̃1·cosθ + 2b̃2·sinθ and
+    Φ''(θ) = 2(ã1 − ã3)·cos2θ − 4ã2·sin2θ + 2b̃1·sinθ + 2b̃2·cosθ; a step is
+    taken only where Φ'' > 0 and it is below POLISH_MAX_STEP, so this never
+    leaves the candidate's basin (nor moves the hard case, where Φ'' = 0).
+    """
+    theta = np.arctan2(sin_t, cos_t)
+    for _ in range(POLISH_STEPS):
+        s, c = np.sin(theta), np.cos(theta)
+        s2, c2 = 2.0 * s * c, c * c - s * s
+        slope = _slope(s, c, a1, a2, a3, b1, b2)
+        curvature = 2.0 * (a1 - a3) * c2 - 4.0 * a2 * s2 + 2.0 * b1 * s + 2.0 * b2 * c
+        step = -slope / np.where(curvature > 0.0, curvature, 1.0)
+        theta = np.where((curvature > 0.0) & (np.abs(step) < POLISH_MAX_STEP), theta + step, theta)
+    return np.sin(theta), np.cos(theta)
 
 
 def translation_least_squares(

@@ -30,14 +30,13 @@ class Status(enum.IntFlag):
     """Flags on a pose that was estimated; OK (0) means nothing to report."""
 
     OK = 0
+    # (The values are fixed: accelerated.py's kernel returns these bits.)
     # Some points had y or y* ≈ 0 (at the camera's height) or y, y* of opposite
     # signs, and were left out of the closed form (they still count in the refinement).
-    POINTS_EXCLUDED_FROM_CLOSED_FORM = enum.auto()
+    POINTS_EXCLUDED_FROM_CLOSED_FORM = 1
     # The refinement stopped at its iteration limit before its convergence test passed.
-    NOT_CONVERGED = enum.auto()
+    NOT_CONVERGED = 2
     # The robust loop stopped at its iteration limit before reaching the requested confidence.
-    RANSAC_ITERATION_LIMIT = enum.auto()
-    # The image points are (nearly) on one line: the pose may be weakly determined.
-    NEARLY_COLLINEAR = enum.auto()
+    RANSAC_ITERATION_LIMIT = 4
     # The covariance is large or ill-conditioned (Fisher information near singular).
-    WEAKLY_DETERMINED = enum.auto()
+    WEAKLY_DETERMINED = 8

@@ -7,11 +7,15 @@ better, which ranks hypotheses with equal inlier counts by how well they fit).
 Hypotheses are drawn in batches and solved together (the closed form
 broadcasts over samples).  The number of hypotheses adapts to the best inlier
 ratio w so far: k = log(1 − confidence) / log(1 − w^SAMPLE_SIZE), capped.
-Sampling uses a numpy Generator, so a seed makes the result reproducible.
+Sampling uses a numpy Generator, so a seed makes the result reproducible;
+the random numbers are drawn up front (`draw_uniforms`, one row per
+hypothesis) and mapped to samples of the usable points, so the numba kernel
+(accelerated.py) takes exactly the same samples in the same order.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -50,17 +54,44 @@ def required_hypotheses(inlier_ratio: float, confidence: float, sample_size: int
     return math.log(1.0 - confidence) / math.log(1.0 - good)
 
 
-def draw_samples(rng: np.random.Generator, pool: IntArray, count: int, sample_size: int = SAMPLE_SIZE) -> IntArray:
-    """`count` samples of `sample_size` distinct entries of `pool`, (count, sample_size).
+def draw_uniforms(rng: np.random.Generator, count: int, sample_size: int = SAMPLE_SIZE) -> FloatArray:
+    """The random numbers behind `count` samples, (count, sample_size) in [0, 1).
 
-    Without replacement within a sample, by the shifting trick: the k-th index
-    is drawn from pool_size − k values and moved past the earlier ones.
+    Drawn before the pool of usable points is known, so that the numba kernel
+    can be handed them and map them itself (`samples_from_uniforms`).
+    """
+    return rng.random((count, sample_size))
+
+
+@functools.lru_cache(maxsize=8)
+def _seeded_uniforms(seed: int, count: int) -> FloatArray:
+    uniforms = draw_uniforms(np.random.default_rng(seed), count)
+    uniforms.flags.writeable = False
+    return uniforms
+
+
+def uniforms_for(rng: np.random.Generator | int | None, count: int) -> FloatArray:
+    """RANSAC's random numbers: from a Generator, or from a seed (computed once per seed and count:
+    seeding a Generator costs more than a whole estimate)."""
+    if isinstance(rng, np.random.Generator):
+        return draw_uniforms(rng, count)
+    if rng is None:
+        return draw_uniforms(np.random.default_rng(), count)
+    return _seeded_uniforms(int(rng), int(count))
+
+
+def samples_from_uniforms(uniforms: FloatArray, pool: IntArray) -> IntArray:
+    """Samples of distinct entries of `pool`, one per row of `uniforms`, (count, sample_size).
+
+    The k-th pick takes one of the pool_size − k values not picked yet:
+    floor(u·(pool_size − k)), then moved past each earlier pick in increasing
+    order of those picks.
     """
     size = len(pool)
+    count, sample_size = uniforms.shape
     picks = np.empty((count, sample_size), dtype=np.int64)
     for k in range(sample_size):
-        draw = rng.integers(0, size - k, size=count)
-        # Shift past each earlier pick, in increasing order of the earlier picks.
+        draw = np.minimum((uniforms[:, k] * (size - k)).astype(np.int64), size - k - 1)
         earlier = np.sort(picks[:, :k], axis=1)
         for j in range(k):
             draw += draw >= earlier[:, j]
@@ -79,8 +110,7 @@ def find_consensus(
     *,
     threshold_px: float,
     confidence: float,
-    max_hypotheses: int,
-    rng: np.random.Generator,
+    uniforms: FloatArray,
 ) -> Consensus:
     """The best closed-form hypothesis from samples of `sample_pool`, and its inliers (eᵀWe < τ²)."""
     if len(sample_pool) < SAMPLE_SIZE:
@@ -91,10 +121,11 @@ def find_consensus(
     # All samples are drawn up front so that the numba kernel (accelerated.py),
     # given the same Generator, sees the same ones; they are then taken in order
     # and the loop stops as soon as `needed` hypotheses have been tried.
-    samples = draw_samples(rng, sample_pool, max_hypotheses)
+    samples = samples_from_uniforms(uniforms, sample_pool)
     best_score = math.inf
     best: tuple[float, float, float] | None = None
     best_inliers = np.zeros(model.n, dtype=bool)
+    max_hypotheses = len(samples)
     needed = float(max_hypotheses)
     tried = 0
     while tried < min(needed, max_hypotheses):

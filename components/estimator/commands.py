@@ -1,0 +1,33 @@
+"""`objservo bench estimator` (cheap to import: the benchmark is loaded when it runs)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument("--trials", type=int, default=200, help="scenes per (N, σ, outliers) row (default 200)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the scene generator (default 0)")
+    parser.add_argument("--quick", action="store_true", help="N ∈ {10, 50}, σ ∈ {0, 1} only (for tests)")
+    parser.add_argument(
+        "--backend", choices=("auto", "numba", "numpy"), default="auto",
+        help="our estimator's kernels: numba when installed (auto), or plain numpy",
+    )
+
+
+def _run(args: argparse.Namespace) -> int:
+    from components.estimator.bench import main
+
+    if args.trials < 1:
+        raise SystemExit("--trials must be at least 1")
+    return main(args.trials, args.seed, args.quick, args.json, args.backend)
+
+
+def register(registry) -> None:  # noqa: ANN001 - components.cli.CommandRegistry
+    registry.add_bench(
+        "estimator",
+        "our pose estimator (paper closed form, refined, robust) beside OpenCV solvePnP, on the same points",
+        _configure,
+        _run,
+    )
