@@ -1,0 +1,1 @@
+"""Feature matcher: query frames against the taught reference model (README.md)."""

@@ -1,0 +1,249 @@
+"""The feature matcher's pure core: a query image against the reference model → correspondences.
+
+Per frame:
+1. preprocess and describe the query exactly as the reference was described
+   (the model's FeatureSettings; only the query's feature budget may differ);
+2. tentative matches: query → model 2-nearest neighbours with Lowe's ratio test,
+   then a mutual (cross) check: the model feature's own nearest query feature
+   must be the same one, which also makes the matches one-to-one;
+3. geometric verification: RANSAC on the planar-motion epipolar constraint
+   (geometry.py; the true geometry of the problem), or a fundamental matrix,
+   or none;
+4. the survivors' reference indices, query pixels and normalised coordinates
+   (x, y) = (Y/X, Z/X) (paper eq. (feature1), distortion removed with the live
+   calibration), and `lost` when fewer than `min_matches` survive.
+
+Only object features are matched: the model holds nothing else (teaching kept
+the features inside the object region).
+"""
+
+from __future__ import annotations
+
+import enum
+import time
+from dataclasses import dataclass, field
+from typing import Annotated, Any
+
+import msgspec
+import numpy as np
+import numpy.typing as npt
+
+from components.matcher.features import FeatureExtractor, FeatureSettings, keypoint_arrays
+from components.matcher.geometry import verify_fundamental, verify_planar_motion
+
+FloatArray = npt.NDArray[np.float64]
+
+# Neighbours fetched per query descriptor: the best, and enough others to find the
+# best at another point when the same corner was described at two or three levels.
+_NEIGHBOURS = 3
+
+
+class Verification(enum.StrEnum):
+    PLANAR = "planar"  # planar-motion epipolar RANSAC (default)
+    FUNDAMENTAL = "fundamental"  # OpenCV fundamental-matrix RANSAC
+    NONE = "none"
+
+
+class MatcherSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """How to match a query against the model.
+
+    max_features: the query's feature budget (0: the model's own).
+    ratio: Lowe's ratio test, best/second-best descriptor distance below it.
+    mutual: keep a match only if it is also the model feature's best query match.
+    max_distance: absolute descriptor distance cap (0: none); Hamming bits for
+        binary descriptors, L2 for SIFT.
+    verification_threshold_px: Sampson (or epipolar) distance for an inlier.
+    min_matches: fewer verified matches than this and the frame is "lost".
+    """
+
+    max_features: Annotated[int, msgspec.Meta(ge=0, le=20000)] = 1000
+    ratio: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.8
+    mutual: bool = True
+    max_distance: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
+    verification: Verification = Verification.PLANAR
+    verification_threshold_px: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 2.0
+    ransac_iterations: Annotated[int, msgspec.Meta(ge=8, le=100000)] = 256
+    min_matches: Annotated[int, msgspec.Meta(ge=1, le=10000)] = 12
+    same_point_radius_px: Annotated[float, msgspec.Meta(ge=0.0, le=20.0)] = 2.5
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ReferenceFeatures:
+    """What the matcher needs of a reference: descriptors, where they were (px and normalised), how described."""
+
+    descriptors: npt.NDArray[Any]
+    pixels: FloatArray
+    normalized: FloatArray
+    feature: FeatureSettings
+
+    def __post_init__(self) -> None:
+        n = len(self.descriptors)
+        if self.pixels.shape != (n, 2) or self.normalized.shape != (n, 2):
+            raise ValueError(f"reference arrays disagree: {n} descriptors, pixels {self.pixels.shape}, "
+                             f"normalized {self.normalized.shape}")
+        if self.descriptors.dtype != self.feature.descriptor_dtype:
+            raise ValueError(f"{self.feature.type.value} descriptors must be "
+                             f"{np.dtype(self.feature.descriptor_dtype).name}, got {self.descriptors.dtype}")
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    reference_indices: npt.NDArray[np.int64]  # (M,) indices into the model
+    pixels: FloatArray  # (M, 2) u, v in the query image
+    normalized: FloatArray  # (M, 2) x, y (distortion removed)
+    distances: FloatArray  # (M,) descriptor distances
+    keypoints_detected: int
+    tentative: int  # after ratio and mutual checks, before verification
+    verified: bool  # False when too few tentative matches to verify
+    lost: bool
+    timings_s: dict[str, float] = field(default_factory=dict)  # detect, match, verify
+
+    def __len__(self) -> int:
+        return int(self.reference_indices.shape[0])
+
+
+class FeatureMatcher:
+    """Matches query images against one reference; keep one per model and reuse it."""
+
+    def __init__(self, reference: ReferenceFeatures, settings: MatcherSettings = MatcherSettings()) -> None:
+        import cv2
+
+        self.reference = reference
+        self.settings = settings
+        query_features = reference.feature
+        if settings.max_features:
+            query_features = query_features.with_max_features(settings.max_features)
+        self.extractor = FeatureExtractor(query_features)
+        norm = cv2.NORM_HAMMING if reference.feature.binary else cv2.NORM_L2
+        self._matcher = cv2.BFMatcher(norm, crossCheck=False)
+        self._point_of = group_same_points(reference.pixels, settings.same_point_radius_px)
+
+    @classmethod
+    def for_model(cls, model: Any, settings: MatcherSettings = MatcherSettings()) -> "FeatureMatcher":
+        """A matcher for a ReferenceModel (components/teach/model.py)."""
+        return cls(ReferenceFeatures(model.descriptors, model.pixels, model.normalized, model.feature), settings)
+
+    def match(self, image: npt.NDArray[Any], camera: Any) -> MatchResult:
+        """Match one query image; `camera` is its PinholeCamera (components/estimator/camera_model.py)."""
+        from components.estimator.camera_model import normalize_pixels
+
+        start = time.perf_counter()
+        keypoints, descriptors = self.extractor.detect_and_compute(image)
+        detected = time.perf_counter()
+        query_px = keypoint_arrays(keypoints)["pixels"]
+        query_idx, reference_idx, distances = self._tentative(descriptors)
+        matched = time.perf_counter()
+        pixels = query_px[query_idx]
+        normalized = normalize_pixels(camera, pixels) if len(pixels) else np.zeros((0, 2))
+        keep, verified = self._verify(reference_idx, pixels, normalized, camera)
+        done = time.perf_counter()
+        count = int(keep.sum())
+        return MatchResult(
+            reference_indices=reference_idx[keep].astype(np.int64), pixels=pixels[keep],
+            normalized=normalized[keep], distances=distances[keep], keypoints_detected=len(keypoints),
+            tentative=len(query_idx), verified=verified, lost=count < self.settings.min_matches,
+            timings_s={"detect": detected - start, "match": matched - detected, "verify": done - matched})
+
+    def _tentative(self, descriptors: npt.NDArray[Any]
+                   ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], FloatArray]:
+        """Ratio test against the best match at another point, mutual check, one match per point."""
+        empty = (np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0))
+        reference = self.reference.descriptors
+        if len(descriptors) < 2 or len(reference) < 2:
+            return empty
+        k = min(_NEIGHBOURS, len(reference))
+        pairs = self._matcher.knnMatch(descriptors, reference, k=k)
+        # (Nq, k) arrays of neighbour indices and distances; rows with fewer than k are padded.
+        index = np.full((len(pairs), k), -1, dtype=np.intp)
+        distance = np.full((len(pairs), k), np.inf)
+        for row, pair in enumerate(pairs):
+            for col, m in enumerate(pair):
+                index[row, col] = m.trainIdx
+                distance[row, col] = m.distance
+        valid = index[:, 0] >= 0
+        point = np.where(index >= 0, self._point_of[np.maximum(index, 0)], -1)
+        # The competitor is the nearest neighbour at another physical point: the same
+        # corner described at two pyramid levels is not an ambiguity.
+        other = (point != point[:, :1]) & (index >= 0)
+        other[:, 0] = False
+        has_other = other.any(axis=1)
+        competitor = np.where(has_other, distance[np.arange(len(index)), np.argmax(other, axis=1)], np.inf)
+        keep = valid & (distance[:, 0] < self.settings.ratio * competitor)
+        if self.settings.max_distance:
+            keep &= distance[:, 0] <= self.settings.max_distance
+        q = np.flatnonzero(keep)
+        r, d = index[keep, 0], distance[keep, 0]
+        if len(q) == 0:
+            return empty
+        if self.settings.mutual:
+            # The best query feature of each candidate point (over all its descriptors) must be q.
+            points = np.unique(self._point_of[r])
+            members = np.flatnonzero(np.isin(self._point_of, points))
+            backward = self._matcher.match(reference[members], descriptors)
+            best_query = {}
+            best_distance = {}
+            for m in backward:
+                p = int(self._point_of[members[m.queryIdx]])
+                if m.distance < best_distance.get(p, np.inf):
+                    best_distance[p], best_query[p] = m.distance, m.trainIdx
+            mutual = np.array([best_query.get(int(self._point_of[ri]), -1) == qi for qi, ri in zip(q, r)])
+            q, r, d = q[mutual], r[mutual], d[mutual]
+        # One match per physical point: the closest descriptor.
+        p = self._point_of[r]
+        order = np.lexsort((d, p))
+        first = np.ones(len(order), bool)
+        first[1:] = p[order][1:] != p[order][:-1]
+        chosen = np.sort(order[first])
+        return q[chosen], r[chosen], d[chosen]
+
+    def _verify(self, reference_idx: npt.NDArray[np.intp], pixels: FloatArray, normalized: FloatArray,
+                camera: Any) -> tuple[npt.NDArray[np.bool_], bool]:
+        n = len(reference_idx)
+        method = self.settings.verification
+        if method is Verification.NONE or n == 0:
+            return np.ones(n, bool), False
+        if method is Verification.PLANAR:
+            result = verify_planar_motion(self.reference.normalized[reference_idx], normalized,
+                                          camera.fx, camera.fy,
+                                          threshold_px=self.settings.verification_threshold_px,
+                                          iterations=self.settings.ransac_iterations,
+                                          seed=self.settings.seed)
+        else:
+            result = verify_fundamental(self.reference.pixels[reference_idx], pixels,
+                                        threshold_px=self.settings.verification_threshold_px)
+        return result.inliers, result.verified
+
+
+def group_same_points(pixels: FloatArray, radius_px: float) -> npt.NDArray[np.intp]:
+    """A point id per reference feature: features within `radius_px` of a leader share its id.
+
+    ORB and SIFT describe one corner at several pyramid levels; those are one
+    physical point (one depth), not rivals in the ratio test and not independent
+    measurements for the estimator.  Greedy leader clustering in the given
+    order (no chaining along an edge); radius 0 makes every feature its own point.
+    """
+    n = len(pixels)
+    ids = np.arange(n, dtype=np.intp)
+    if radius_px <= 0 or n == 0:
+        return ids
+    cell = np.floor(np.asarray(pixels) / radius_px).astype(np.int64)
+    leaders: dict[tuple[int, int], list[int]] = {}
+    for i in range(n):
+        cx, cy = int(cell[i, 0]), int(cell[i, 1])
+        found = -1
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for leader in leaders.get((cx + dx, cy + dy), ()):
+                    if np.hypot(*(pixels[i] - pixels[leader])) <= radius_px:
+                        found = leader
+                        break
+                if found >= 0:
+                    break
+            if found >= 0:
+                break
+        if found >= 0:
+            ids[i] = ids[found]
+        else:
+            leaders.setdefault((cx, cy), []).append(i)
+    return ids

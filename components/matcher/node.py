@@ -1,0 +1,94 @@
+"""The matcher's process: camera/image (latest only) + camera/calibration → matcher/correspondences.
+
+Each loop takes the newest image (a ring of one: frames that arrived while the
+previous one was being matched are dropped and counted, never queued), matches
+it against the reference model with the live calibration, and publishes the
+FeatureCorrespondences with header.source_stamp_ns = the image's source stamp
+(so latency is traceable to the camera frame) and `lost` set when too few
+matches survived (the survivors are still listed; `lost` is authoritative).
+Frames are skipped, counted, until a calibration of their size has arrived.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from components.camera.calibration_file import pinhole_camera
+from components.camera.config import resolve
+from components.camera.sources import image_array
+from components.matcher.config import MatcherConfig
+from components.matcher.core import FeatureMatcher, MatchResult
+from components.node import Node
+from components.teach.model import ReferenceModel, load_model
+from interfaces.keys import CAMERA_CALIBRATION, CAMERA_IMAGE, MATCHER_CORRESPONDENCES
+from interfaces.messages import CameraCalibration, ComponentHealth, FeatureCorrespondences, Image
+from interfaces.session import ZenohSettings
+
+COMPONENT = "matcher"
+
+
+def correspondences_message(result: MatchResult, model: ReferenceModel, image: Image, header_factory,  # noqa: ANN001
+                            stamp_ns: int | None) -> FeatureCorrespondences:
+    source = image.header.source_stamp_ns or image.header.stamp_ns
+    return FeatureCorrespondences(
+        header=header_factory(source_stamp_ns=source, frame_id="camera", stamp_ns=stamp_ns),
+        model_id=model.model_id,
+        reference_indices=[int(i) for i in result.reference_indices],
+        pixels=[(float(u), float(v)) for u, v in result.pixels],
+        normalized=[(float(x), float(y)) for x, y in result.normalized],
+        keypoints_detected=result.keypoints_detected, lost=result.lost)
+
+
+def run_matcher(config: MatcherConfig, base_dir: Path, settings: ZenohSettings | None = None,
+                model_path: Path | None = None) -> int:
+    model = load_model(model_path or resolve(base_dir, config.model))
+    matcher = FeatureMatcher.for_model(model, config.matcher)
+    with Node(COMPONENT, config.robot_id, settings, status_period_s=config.status_period_s) as node:
+        node.log.info("%s; %s", model.summary(), config.matcher)
+        latest_calibration: list[CameraCalibration] = []
+
+        def on_calibration(message: CameraCalibration) -> None:
+            if latest_calibration and latest_calibration[0] == message:
+                return
+            latest_calibration[:] = [message]
+
+        node.subscribe(CAMERA_CALIBRATION, on_calibration)
+        images = node.latest(CAMERA_IMAGE)
+        publisher = node.publisher(MATCHER_CORRESPONDENCES)
+        cameras: dict[tuple, object] = {}
+        node.set_health(ComponentHealth.STARTING, "waiting for images and the calibration")
+        while not node.stop_requested:
+            image = images.take(config.frame_timeout_s)
+            if image is None:
+                if not node.stop_requested:
+                    node.set_health(ComponentHealth.DEGRADED, f"no image for {config.frame_timeout_s} s")
+                continue
+            received = time.monotonic()
+            calibration = latest_calibration[0] if latest_calibration else None
+            if calibration is None or (calibration.width, calibration.height) != (image.width, image.height):
+                node.count("skipped:no_calibration" if calibration is None else "skipped:size_mismatch")
+                node.set_health(ComponentHealth.STARTING if calibration is None else ComponentHealth.DEGRADED,
+                                "no calibration yet" if calibration is None else
+                                f"image {image.width}x{image.height}, calibration "
+                                f"{calibration.width}x{calibration.height}")
+                continue
+            key = (calibration.fx, calibration.fy, calibration.cx, calibration.cy, tuple(calibration.distortion))
+            camera = cameras.get(key)
+            if camera is None:
+                camera = cameras[key] = pinhole_camera(calibration)
+            result = matcher.match(image_array(image), camera)
+            stamp = None
+            if config.stamp_clock == "source":
+                stamp = (image.header.source_stamp_ns or image.header.stamp_ns) + \
+                    int((time.monotonic() - received) * 1e9)
+            publisher.publish(correspondences_message(result, model, image, publisher.header, stamp))
+            node.count("frames")
+            node.count("matches", len(result))
+            if result.lost:
+                node.count("lost")
+                node.set_health(ComponentHealth.DEGRADED,
+                                f"object lost: {len(result)} matches < {config.matcher.min_matches}")
+            else:
+                node.set_health(ComponentHealth.OK)
+    return 0

@@ -1,0 +1,1 @@
+"""Teaching: the reference model of the object at the goal pose (README.md)."""
