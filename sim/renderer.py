@@ -21,7 +21,7 @@ them is drawn last), each box's front faces not overlapping each other.
 
 Lens distortion (OpenCV model): the scene is rendered into an ideal pinhole
 image large enough to cover every distorted pixel's ray, then resampled with
-cv2.remap through maps computed once (cv2.undistortPointsIter).
+cv2.remap through maps computed once (cv2.undistortPoints, iterated to convergence).
 """
 
 from __future__ import annotations
@@ -147,8 +147,8 @@ def _ideal_view_and_maps(intrinsics: Intrinsics) -> tuple[_View, tuple[np.ndarra
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     pixels = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
     criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-10)
-    xy = cv2.undistortPointsIter(pixels, intrinsics.matrix, np.array(intrinsics.distortion), None, None,
-                                 criteria).reshape(-1, 2)
+    xy = cv2.undistortPoints(pixels, intrinsics.matrix, np.array(intrinsics.distortion),
+                             criteria=criteria).reshape(-1, 2)
     if not np.isfinite(xy).all():
         raise RenderError("the distortion model cannot be inverted over the image")
     # Check the inverse: re-distorting must land back on the pixels.
@@ -188,21 +188,6 @@ def _clip_polygon(points: FloatArray, planes: Sequence[tuple[FloatArray, float]]
                 kept.append(p + (q - p) * (dp / (dp - dq)))
         points = np.array(kept) if kept else np.empty((0, 3))
     return points
-
-
-def _polygon_area_2d(points: FloatArray) -> float:
-    x, y = points[:, 0], points[:, 1]
-    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
-
-
-def _polygon_area_3d(points: FloatArray) -> float:
-    if len(points) < 3:
-        return 0.0
-    origin = points[0]
-    total = np.zeros(3)
-    for a, b in zip(points[1:-1], points[2:]):
-        total += np.cross(a - origin, b - origin)
-    return 0.5 * float(np.linalg.norm(total))
 
 
 def box_draw_order(boxes: Sequence[Box], camera_in_object: FloatArray) -> list[Box]:
@@ -248,6 +233,8 @@ class Renderer:
         self._u = np.arange(self.view.width, dtype=np.float32)
         self._v = np.arange(self.view.height, dtype=np.float32)
         self._opencv_k = self.view.matrix @ _OPENCV_FROM_PAPER
+        self._clear = np.empty((self.view.height, self.view.width, 3), np.uint8)
+        self._clear[:] = clear_colour
 
     def _clip_planes(self) -> list[tuple[FloatArray, float]]:
         v, m = self.view, _CLIP_MARGIN_PX
@@ -265,8 +252,7 @@ class Renderer:
         """One frame: `background` quads in world coordinates, then `boxes` (object frame) at
         `object_pose` (None: the object is not drawn, e.g. hidden)."""
         view = self.view
-        colour = np.empty((view.height, view.width, 3), np.uint8)
-        colour[:] = self.clear_colour
+        colour = self._clear.copy()
         depth_image = np.zeros((view.height, view.width), np.float32) if depth else None
         mask = np.zeros((view.height, view.width), np.uint8)  # always: it counts the object's pixels
         rotation, translation = camera.extrinsics()
@@ -306,9 +292,10 @@ class Renderer:
         if x1 <= x0 or y1 <= y0:
             return
         pixels = np.column_stack([u, v])
-        texture = self._mip_level(quad, polygon, pixels)
+        u_edge, v_edge = rotation @ quad.u_edge, rotation @ quad.v_edge
+        texture = self._mip_level(quad, polygon - corners[0], u_edge, v_edge, pixels)
         th, tw = texture.shape[:2]
-        du, dv = rotation @ quad.u_edge / tw, rotation @ quad.v_edge / th
+        du, dv = u_edge / tw, v_edge / th
         # Texel (i, j) (OpenCV: integer = texel centre) sits at origin + (i + ½)·du + (j + ½)·dv.
         texel_to_camera = np.column_stack([du, dv, corners[0] + 0.5 * (du + dv)])
         to_box = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
@@ -334,13 +321,17 @@ class Renderer:
             cv2.bitwise_or(roi, coverage, dst=roi)
 
     @staticmethod
-    def _mip_level(quad: Quad, polygon: FloatArray, pixels: FloatArray) -> np.ndarray:
+    def _mip_level(quad: Quad, offsets: FloatArray, u_edge: FloatArray, v_edge: FloatArray,
+                   pixels: FloatArray) -> np.ndarray:
+        """The mip level whose texels are closest to (not smaller than) the pixels they cover."""
         levels = quad.texture.levels
         if len(levels) == 1:
             return levels[0]
-        pixel_area = max(_polygon_area_2d(pixels), 1.0)
-        texels_per_m2 = quad.texture.width * quad.texture.height / (quad.width_m * quad.height_m)
-        texel_area = _polygon_area_3d(polygon) * texels_per_m2
+        # The clipped polygon in full-resolution texel coordinates (the edges are orthogonal).
+        texels = np.column_stack([offsets @ u_edge * (quad.texture.width / quad.width_m**2),
+                                  offsets @ v_edge * (quad.texture.height / quad.height_m**2)])
+        texel_area = abs(cv2.contourArea(texels.astype(np.float32)))
+        pixel_area = max(abs(cv2.contourArea(pixels.astype(np.float32))), 1.0)
         ratio = math.sqrt(texel_area / pixel_area)
         level = int(math.floor(math.log2(ratio))) if ratio > 1.0 else 0
         return levels[min(level, len(levels) - 1)]

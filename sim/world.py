@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import numpy.typing as npt
@@ -45,24 +46,25 @@ class Quad:
     texture: tx.MipTexture
     is_object: bool = False
 
-    @property
+    @cached_property
     def normal(self) -> Vector:
         n = np.cross(self.v_edge, self.u_edge)
         return n / np.linalg.norm(n)
 
-    @property
+    @cached_property
     def corners(self) -> Vector:
         """(4, 3): origin, origin + u, origin + u + v, origin + v."""
         o, u, v = self.origin, self.u_edge, self.v_edge
         return np.array([o, o + u, o + u + v, o + v])
 
-    @property
+    @cached_property
     def width_m(self) -> float:
         return float(np.linalg.norm(self.u_edge))
 
-    @property
+    @cached_property
     def height_m(self) -> float:
         return float(np.linalg.norm(self.v_edge))
+
 
 
 @dataclass(frozen=True, eq=False)

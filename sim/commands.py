@@ -1,0 +1,96 @@
+"""`objservo sim-world SCENARIO ...` and `objservo bench sim` (cheap to import: heavy imports in run)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+_CAN_INTERFACES = ("socketcan", "virtual", "udp_multicast", "none")  # == sim.process.CAN_INTERFACES
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not value > 0.0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text} is not a positive number")
+    return value
+
+
+def _configure_sim_world(parser: argparse.ArgumentParser) -> None:
+    from interfaces import session
+
+    parser.add_argument("scenario", help="scenario file, or the name of a shipped one "
+                                         "(start_left, start_right, start_far, bed_pushed, object_hidden)")
+    parser.add_argument("--speed", type=_positive, default=1.0,
+                        help="simulation time per wall time (default 1: real time)")
+    parser.add_argument("--can-interface", choices=_CAN_INTERFACES, default="socketcan",
+                        help="python-can interface of the emulated ODrive axes (default socketcan; "
+                             "udp_multicast only inside a private network namespace; none: no CAN)")
+    parser.add_argument("--can-channel", default=None,
+                        help="CAN channel (default vcan0 for socketcan, python-can's group for udp_multicast)")
+    parser.add_argument("--robot", default="robot1", help="robot id in the Zenoh keys (default robot1)")
+    parser.add_argument("--duration", type=_positive, default=None, help="seconds of simulation time "
+                                                                         "(default: the scenario's)")
+    parser.add_argument("--epoch-ns", type=int, default=None,
+                        help="stamp of simulation time 0 (default: the wall clock at start)")
+    parser.add_argument("--calibration-out", type=Path, default=None, metavar="FILE",
+                        help="write the camera calibration (ROS camera_info YAML) to FILE at start")
+    parser.add_argument("--snapshot-goal", type=Path, default=None, metavar="DIR",
+                        help="only render the goal pose into DIR (color.png, depth_mm.png, object_mask.png, "
+                             "calibration.yaml, snapshot.json) for teaching, and exit")
+    parser.add_argument("--snapshot-exposure-ev", type=float, default=None,
+                        help="exposure of the snapshot (default: the scenario's)")
+    parser.add_argument("--log-level", default="INFO")
+    session.add_arguments(parser)
+
+
+def _run_sim_world(args: argparse.Namespace) -> int:
+    import sys
+
+    import cv2
+
+    from components.node import configure_logging
+    from interfaces.session import settings_from_arguments
+    from sim.process import CanSettings, RunOptions, SimProcessError, SimulatorProcess, default_channel
+    from sim.scenario import ScenarioError, load_scenario
+    from sim.simulation import Simulation
+    from sim.snapshot import SnapshotError, write_calibration, write_goal_snapshot
+
+    configure_logging(args.log_level)
+    cv2.setNumThreads(1)
+    try:
+        scenario = load_scenario(args.scenario)
+        if args.snapshot_goal is not None:
+            simulation = Simulation(scenario)
+            frame = write_goal_snapshot(simulation, args.snapshot_goal, exposure_ev=args.snapshot_exposure_ev)
+            print(f"goal snapshot of {scenario.name} in {args.snapshot_goal}: "
+                  f"{int((frame.object_mask > 0).sum())} object pixels")
+            return 0
+        channel = args.can_channel if args.can_channel is not None else default_channel(args.can_interface)
+        options = RunOptions(speed=args.speed, can=CanSettings(args.can_interface, channel),
+                             robot_id=args.robot, duration_s=args.duration, epoch_ns=args.epoch_ns)
+        process = SimulatorProcess(scenario, options, settings_from_arguments(args))
+        if args.calibration_out is not None:
+            write_calibration(process.simulation.intrinsics, args.calibration_out)
+        return process.run()
+    except (ScenarioError, SimProcessError, SnapshotError, ValueError) as error:
+        print(f"objservo sim-world: {error}", file=sys.stderr)
+        return 2
+
+
+def _configure_bench(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.add_argument("--seconds", type=_positive, default=2.0, help="time per measurement (default 2)")
+    parser.add_argument("--scenario", default="start_left", help="scenario whose world is rendered")
+
+
+def _run_bench(args: argparse.Namespace) -> int:
+    from sim.bench import run_bench
+
+    return run_bench(args)
+
+
+def register(registry) -> None:  # noqa: ANN001 - components.cli.CommandRegistry
+    registry.add("sim-world", "run the simulator: robot, ODrive axes on CAN, camera, movable object",
+                 _configure_sim_world, _run_sim_world)
+    registry.add_bench("sim", "simulator: renders per second at 640x480 on one core, CAN emulation frames/s",
+                       _configure_bench, _run_bench)
