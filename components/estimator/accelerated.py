@@ -47,6 +47,8 @@ _MIN_DEPTH = 1e-6
 _RELATIVE_TOLERANCE = 1e-6
 _ABSOLUTE_TOLERANCE_PX2 = 1e-18
 
+# Codes of _closed_form.
+CF_UNIQUE, CF_AMBIGUOUS, CF_FAILED = 0, 1, 2
 # Status codes of the kernels.
 _OK = 0
 _DEGENERATE = 1
@@ -116,10 +118,10 @@ def _quartic_real_parts(c1: float, c2: float, c3: float, c4: float, out: FloatAr
 
 @_jit
 def _rotation(a1: float, a2: float, a3: float, b1: float, b2: float, rounding_scale: float):  # noqa: ANN202
-    """(ok, sinθ, cosθ): closed_form.rotation_from_sums for one set of sums."""
+    """(well_posed, unique, sinθ, cosθ): closed_form.rotation_from_sums for one set of sums."""
     scale = a1 + a3
     if not scale > _TRACE_FLOOR * rounding_scale:
-        return False, 0.0, 1.0
+        return False, False, 0.0, 1.0
     a1, a2, a3, b1, b2 = a1 / scale, a2 / scale, a3 / scale, b1 / scale, b2 / scale
     trace = a1 + a3
     det = a1 * a3 - a2 * a2
@@ -165,14 +167,14 @@ def _rotation(a1: float, a2: float, a3: float, b1: float, b2: float, rounding_sc
             best_cost = cost
             best = k
     if best < 0:
-        return False, 0.0, 1.0
-    well_posed = True
+        return False, False, 0.0, 1.0
+    unique = True
     for k in range(6):
         separation = math.hypot(sins[k] - sins[best], coss[k] - coss[best])
         s, c = sins[k], coss[k]
         slope = (a1 - a3) * 2.0 * s * c + 2.0 * a2 * (c * c - s * s) - 2.0 * b1 * c + 2.0 * b2 * s
         if separation > _AMBIGUITY_SEPARATION and costs[k] <= best_cost + _AMBIGUITY_COST and abs(slope) <= _STATIONARY:
-            well_posed = False
+            unique = False
     # closed_form._polish_angle
     theta = math.atan2(sins[best], coss[best])
     for _ in range(_POLISH_STEPS):
@@ -184,12 +186,15 @@ def _rotation(a1: float, a2: float, a3: float, b1: float, b2: float, rounding_sc
             step = -slope / curvature
             if abs(step) < _POLISH_MAX_STEP:
                 theta += step
-    return well_posed, math.sin(theta), math.cos(theta)
+    return True, unique, math.sin(theta), math.cos(theta)
 
 
 @_jit
 def _closed_form(xs: FloatArray, ys: FloatArray, depth: FloatArray, x: FloatArray, y: FloatArray, idx: npt.NDArray[np.int64]):  # noqa: ANN202
-    """(ok, θ, t_x, t_y): the paper's closed form on the points idx (closed_form.py, O(N) sums)."""
+    """(code, θ, t_x, t_y): the paper's closed form on the points idx (closed_form.py, O(N) sums).
+
+    code: CF_UNIQUE, CF_AMBIGUOUS (a pose, but another θ fits as well) or CF_FAILED.
+    """
     s = np.zeros((4, 4))
     for i in idx:
         r = ys[i] / y[i]
@@ -222,9 +227,9 @@ def _closed_form(xs: FloatArray, ys: FloatArray, depth: FloatArray, x: FloatArra
     b1 = -(sas[3, 1] - sas[1, 3] + sas[2, 0] - sas[0, 2])
     b2 = -(sbs[3, 1] - sbs[1, 3] + sbs[2, 0] - sbs[0, 2])
     trace = s[0, 0] + s[1, 1] + s[2, 2] + s[3, 3]
-    ok, sin_t, cos_t = _rotation(a1, a2, a3, b1, b2, trace * trace)
+    ok, unique, sin_t, cos_t = _rotation(a1, a2, a3, b1, b2, trace * trace)
     if not ok:
-        return False, 0.0, 0.0, 0.0
+        return CF_FAILED, 0.0, 0.0, 0.0
     # Paper's (t_x, t_y) least squares on d_i, e_i.
     n = idx.shape[0]
     sum_x = 0.0
@@ -242,8 +247,8 @@ def _closed_form(xs: FloatArray, ys: FloatArray, depth: FloatArray, x: FloatArra
     t_y = (sum_x * t_x + sum_e) / n
     theta = math.atan2(sin_t, cos_t)
     if not (math.isfinite(theta) and math.isfinite(t_x) and math.isfinite(t_y)):
-        return False, 0.0, 0.0, 0.0
-    return True, theta, t_x, t_y
+        return CF_FAILED, 0.0, 0.0, 0.0
+    return (CF_UNIQUE if unique else CF_AMBIGUOUS), theta, t_x, t_y
 
 
 @_jit
@@ -428,8 +433,8 @@ def _consensus(
         if tried >= needed:
             break
         tried += 1
-        ok, theta, t_x, t_y = _closed_form(xs, ys, depth, x, y, samples[k])
-        if not ok:
+        code, theta, t_x, t_y = _closed_form(xs, ys, depth, x, y, samples[k])
+        if code == CF_FAILED:
             continue
         _squared_errors(points_ref, observed, weights, theta, t_x, t_y, errors)
         score = 0.0
@@ -456,12 +461,14 @@ def _consensus(
 # Method codes of _estimate.
 CLOSED_FORM, REFINED, ROBUST = 0, 1, 2
 # Result codes of _estimate, mapped to Reason by `estimate`.
-R_OK, R_NON_FINITE, R_TOO_FEW, R_NEAR_HEIGHT, R_AMBIGUOUS, R_BEHIND, R_SINGULAR, R_NO_CONSENSUS, R_NUMERICAL = range(9)
+(R_OK, R_NON_FINITE, R_TOO_FEW, R_NEAR_HEIGHT, R_AMBIGUOUS, R_BEHIND, R_SINGULAR, R_NO_CONSENSUS, R_NUMERICAL,
+ R_NOT_DETERMINED) = range(10)
 # Flag bits of _estimate: the values of errors.Status.
 F_EXCLUDED = int(Status.POINTS_EXCLUDED_FROM_CLOSED_FORM)
 F_NOT_CONVERGED = int(Status.NOT_CONVERGED)
 F_RANSAC_LIMIT = int(Status.RANSAC_ITERATION_LIMIT)
 F_WEAK = int(Status.WEAKLY_DETERMINED)
+F_AMBIGUOUS = int(Status.CLOSED_FORM_AMBIGUOUS)
 
 
 @_jit
@@ -520,8 +527,10 @@ def _estimate(
     h = np.empty((3, 3))
 
     if method == CLOSED_FORM:
-        ok, theta, t_x, t_y = _closed_form(xs, ys, depth, x, y, pool)
-        if not ok:
+        code, theta, t_x, t_y = _closed_form(xs, ys, depth, x, y, pool)
+        if code == CF_FAILED:
+            return R_NOT_DETERMINED, 0.0, 0.0, 0.0, 0.0, n_usable, 0, 0, flags
+        if code == CF_AMBIGUOUS:
             return R_AMBIGUOUS, 0.0, 0.0, 0.0, 0.0, n_usable, 0, 0, flags
         _squared_errors(points_ref, observed, weights, theta, t_x, t_y, errors)
         cost = 0.0
@@ -540,9 +549,9 @@ def _estimate(
                 for coordinate in range(2):
                     saved = observed[j, coordinate]
                     observed[j, coordinate] = saved + fd_step
-                    ok2, th2, tx2, ty2 = _closed_form(xs, ys, depth, x, y, pool)
+                    code2, th2, tx2, ty2 = _closed_form(xs, ys, depth, x, y, pool)
                     observed[j, coordinate] = saved
-                    if not ok2:
+                    if code2 == CF_FAILED:
                         return R_NUMERICAL, 0.0, 0.0, 0.0, 0.0, n, 0, 0, flags
                     dth = math.atan2(math.sin(th2 - theta), math.cos(th2 - theta))
                     jac = (dth / fd_step, (tx2 - t_x) / fd_step, (ty2 - t_y) / fd_step)
@@ -554,9 +563,11 @@ def _estimate(
 
     hypotheses = 0
     if method == REFINED:
-        ok, theta, t_x, t_y = _closed_form(xs, ys, depth, x, y, pool)
-        if not ok:
-            return R_AMBIGUOUS, 0.0, 0.0, 0.0, 0.0, n_usable, 0, 0, flags
+        code, theta, t_x, t_y = _closed_form(xs, ys, depth, x, y, pool)
+        if code == CF_FAILED:
+            return R_NOT_DETERMINED, 0.0, 0.0, 0.0, 0.0, n_usable, 0, 0, flags
+        if code == CF_AMBIGUOUS:
+            flags |= F_AMBIGUOUS
         for i in range(n):
             inliers_out[i] = True
         status, theta, t_x, t_y, cost, iterations, converged = _refine(
@@ -590,9 +601,11 @@ def _estimate(
                 if inliers_out[i] and usable[i]:
                     seed[k] = i
                     k += 1
-            ok, th2, tx2, ty2 = _closed_form(xs, ys, depth, x, y, seed)
-            if ok:
+            code, th2, tx2, ty2 = _closed_form(xs, ys, depth, x, y, seed)
+            if code != CF_FAILED:
                 theta, t_x, t_y = th2, tx2, ty2
+                if code == CF_AMBIGUOUS:
+                    flags |= F_AMBIGUOUS
         iterations = 0
         reselected = np.empty(n, dtype=np.bool_)
         for round_ in range(3):
@@ -702,7 +715,9 @@ def _error(code: int, count: int, n: int, min_height_px: float, threshold_px: fl
     if code == R_NEAR_HEIGHT:
         return api.near_camera_height_error(count, n, min_height_px)
     if code == R_AMBIGUOUS:
-        return EstimationError(Reason.DEGENERATE_GEOMETRY, "the pair constraints do not determine θ (two equally good solutions)")
+        return EstimationError(Reason.DEGENERATE_GEOMETRY, _cf.AMBIGUOUS_MESSAGE)
+    if code == R_NOT_DETERMINED:
+        return EstimationError(Reason.DEGENERATE_GEOMETRY, _cf.NOT_DETERMINED_MESSAGE)
     if code == R_BEHIND:
         return EstimationError(Reason.DEGENERATE_GEOMETRY, "the pose puts points at or behind the camera")
     if code == R_SINGULAR:

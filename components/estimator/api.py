@@ -289,9 +289,15 @@ def estimate_pose(
         raise near_camera_height_error(n_usable, n, min_height_px)
     x_cur, y_cur = observed[:, 0], observed[:, 1]
 
+    ambiguous = [False]
+
     def solve_closed_form(mask: BoolArray) -> tuple[float, float, float]:
         idx = np.flatnonzero(mask)
-        pose = closed_form.closed_form_pose(reference.x[idx], reference.y[idx], reference.depth[idx], x_cur[idx], y_cur[idx])
+        pose = closed_form.closed_form_pose(
+            reference.x[idx], reference.y[idx], reference.depth[idx], x_cur[idx], y_cur[idx],
+            allow_ambiguous=method != "closed_form",
+        )
+        ambiguous[0] |= not pose.unique
         return pose.theta, pose.t_x, pose.t_y
 
     model = make_reprojection_model(reference.points, observed, camera)
@@ -343,6 +349,8 @@ def estimate_pose(
             start = (refined.theta, refined.t_x, refined.t_y)
     if not refined.converged:
         status |= Status.NOT_CONVERGED
+    if ambiguous[0]:
+        status |= Status.CLOSED_FORM_AMBIGUOUS
     h = refined.information
     det = normalized_determinant(h)
     if det < DEGENERATE_NORMALIZED_DET:

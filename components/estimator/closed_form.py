@@ -66,6 +66,9 @@ _FORM_C = _form({(_RX, _R): 1.0, (_R, _RX): -1.0, (_XREF, _ONE): 1.0, (_ONE, _XR
 _FORMS_AB = np.stack((_FORM_A, _FORM_B))  # (2, 4, 4)
 _FORMS_ABC_FLAT = np.stack((_FORM_A, _FORM_B, _FORM_C)).reshape(3, 16)
 
+NOT_DETERMINED_MESSAGE = "the pair constraints carry no information on θ (e.g. all points on one vertical line)"
+AMBIGUOUS_MESSAGE = "two values of θ fit the pair constraints equally well (e.g. all points on one 3-D line)"
+
 MIN_POINTS = 3
 """Fewest points for the closed form: two points give one pair constraint, whose
 two solutions on the unit circle cost the same (Φ = 0), so θ is ambiguous."""
@@ -92,7 +95,8 @@ class RotationSolution(NamedTuple):
     cos_theta: FloatArray
     lam: FloatArray  # the chosen root λ of eq. (lambda), in the units of the sums
     cost: FloatArray  # Φ at the chosen root, without the constant Σc²
-    well_posed: npt.NDArray[np.bool_]  # False where θ is not determined (see AMBIGUITY_*)
+    well_posed: npt.NDArray[np.bool_]  # False where the sums carry no information on θ (WELL_POSED_RELATIVE_TRACE)
+    unique: npt.NDArray[np.bool_]  # False where another stationary point is as good (AMBIGUITY_*)
 
 
 class ClosedFormPose(NamedTuple):
@@ -101,6 +105,7 @@ class ClosedFormPose(NamedTuple):
     t_y: float
     lam: float
     cost: float
+    unique: bool  # False: another θ fits the pair constraints as well (only with allow_ambiguous)
 
 
 def depth_ratios(y_ref: npt.ArrayLike, y_cur: npt.ArrayLike) -> FloatArray:
@@ -336,9 +341,10 @@ def rotation_from_sums(sums: PairSums) -> RotationSolution:
         & (cost <= best_cost[..., None] + AMBIGUITY_RELATIVE_COST)
         & (np.abs(_slope(sin_t, cos_t, a1c, a2c, a3c, b1c, b2c)) <= STATIONARY_SLOPE)
     )
-    well_posed = positive & np.isfinite(best_cost) & ~rival.any(axis=-1)
+    well_posed = positive & np.isfinite(best_cost)
+    unique = ~rival.any(axis=-1)
     best_sin, best_cos = _polish_angle(best_sin, best_cos, a1n, a2n, a3n, b1n, b2n)
-    return RotationSolution(best_sin, best_cos, pick(lam) * scale, best_cost * scale, well_posed)
+    return RotationSolution(best_sin, best_cos, pick(lam) * scale, best_cost * scale, well_posed, unique)
 
 
 STATIONARY_SLOPE = 1e-9
@@ -414,11 +420,15 @@ def closed_form_pose(
     depth_ref: npt.ArrayLike,
     x_cur: npt.ArrayLike,
     y_cur: npt.ArrayLike,
+    *,
+    allow_ambiguous: bool = False,
 ) -> ClosedFormPose:
     """The paper's closed form on one set of points (all of them; no guard against y ≈ 0).
 
     Raises EstimationError for fewer than 3 points or when the pair
-    constraints do not determine θ.  The public `estimate_pose` adds the
+    constraints do not determine θ; also when two values of θ fit them
+    equally well, unless allow_ambiguous (then the least-cost one is
+    returned with unique=False, e.g. as a start for the refinement).  The public `estimate_pose` adds the
     input checks and leaves out points near the camera's height.
 
     Example (a pure rotation of 0.1 rad):
@@ -436,10 +446,12 @@ def closed_form_pose(
         raise EstimationError(Reason.TOO_FEW_POINTS, f"the closed form needs {MIN_POINTS} points, got {len(x)}")
     rotation = rotation_from_sums(pair_sums(xs, ys, x, y))
     if not bool(rotation.well_posed):
-        raise EstimationError(Reason.DEGENERATE_GEOMETRY, "the pair constraints do not determine θ (two equally good solutions)")
+        raise EstimationError(Reason.DEGENERATE_GEOMETRY, NOT_DETERMINED_MESSAGE)
+    if not (bool(rotation.unique) or allow_ambiguous):
+        raise EstimationError(Reason.DEGENERATE_GEOMETRY, AMBIGUOUS_MESSAGE)
     t_x, t_y = translation_least_squares(xs, ys, depth, x, y, rotation.sin_theta, rotation.cos_theta)
     theta = float(np.arctan2(rotation.sin_theta, rotation.cos_theta))
-    result = ClosedFormPose(theta, float(t_x), float(t_y), float(rotation.lam), float(rotation.cost))
-    if not all(np.isfinite(result)):
+    result = ClosedFormPose(theta, float(t_x), float(t_y), float(rotation.lam), float(rotation.cost), bool(rotation.unique))
+    if not all(np.isfinite(result[:5])):
         raise EstimationError(Reason.NUMERICAL_FAILURE, f"non-finite closed-form result {result}")
     return result

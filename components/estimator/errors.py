@@ -40,3 +40,6 @@ class Status(enum.IntFlag):
     RANSAC_ITERATION_LIMIT = 4
     # The covariance is large or ill-conditioned (Fisher information near singular).
     WEAKLY_DETERMINED = 8
+    # The closed form found two equally good θ (see closed_form.AMBIGUITY_*); the refinement
+    # started from the one of least cost Φ (which need not be the one of least reprojection error).
+    CLOSED_FORM_AMBIGUOUS = 16
