@@ -37,7 +37,8 @@ from sim.odrive import AxisTiming, EmulatedAxis, OdriveEmulator, RawFrame
 from sim.renderer import CameraPose, Renderer
 from sim.robot import Motor, MotorParams
 from sim.scenario import load_scenario
-from sim.simulation import FrameState, Simulation
+from sim.physics import FrameState
+from sim.simulation import Simulation
 from sim.world import Quad
 
 
@@ -53,7 +54,7 @@ def _rate(work: Callable[[int], None], seconds: float) -> tuple[float, int]:
 
 def _path(simulation: Simulation, steps: int = 64) -> list[Pose2D]:
     """Robot poses from the start to the goal: a spread of views of the object."""
-    start, goal = simulation.robot.pose, simulation.goal_robot_pose()
+    start, goal = simulation.physics.robot.pose, simulation.physics.goal_robot_pose()
     poses = []
     for k in range(steps):
         s = k / (steps - 1)
@@ -99,7 +100,7 @@ def _raycast_faces(simulation: Simulation, camera: CameraPose) -> list[tuple[Qua
 
     rotation, translation = camera.extrinsics()
     faces = [(quad, rotation, translation) for quad in simulation.world.background]
-    r_wo, t_wo = object_to_world(simulation.world.object_pose(0.0))
+    r_wo, t_wo = object_to_world(simulation.physics.object_pose(0.0))
     r_co, t_co = rotation @ r_wo, rotation @ t_wo + translation
     for box in box_draw_order(simulation.world.object_boxes, r_co.T @ (-t_co)):
         faces.extend((quad, r_co, t_co) for quad in box.faces)
@@ -110,7 +111,7 @@ def bench_rendering(scenario_name: str, seconds: float) -> dict[str, dict[str, f
     scenario = load_scenario(scenario_name)
     simulation = Simulation(scenario)
     poses = _path(simulation)
-    object_pose = simulation.world.object_pose(0.0)
+    object_pose = simulation.physics.object_pose(0.0)
 
     def state(i: int) -> FrameState:
         return FrameState(i, 0, poses[i % len(poses)], 0.0, 0.0, object_pose, False)

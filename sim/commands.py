@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-_CAN_INTERFACES = ("socketcan", "virtual", "udp_multicast", "none")  # == sim.process.CAN_INTERFACES
+_CAN_INTERFACES = ("socketcan", "virtual", "udp_multicast", "none")  # == sim.device.CAN_INTERFACES
 
 
 def _positive(text: str) -> float:
@@ -50,7 +50,8 @@ def _run_sim_world(args: argparse.Namespace) -> int:
 
     from components.node import configure_logging
     from interfaces.session import settings_from_arguments
-    from sim.process import CanSettings, RunOptions, SimProcessError, SimulatorProcess, default_channel
+    from sim.device import CanSettings, SimProcessError, default_channel
+    from sim.process import RunOptions, SimulatorProcess
     from sim.scenario import ScenarioError, load_scenario
     from sim.simulation import Simulation
     from sim.snapshot import SnapshotError, write_calibration, write_goal_snapshot

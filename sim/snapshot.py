@@ -85,6 +85,7 @@ def write_goal_snapshot(simulation: Simulation, directory: Path, *, exposure_ev:
     write_calibration(simulation.intrinsics, directory / CALIBRATION_FILE)
     truth = frame.truth
     scenario = simulation.scenario
+    goal_in_object = simulation.physics.goal_camera_in_object
     metadata = {
         "scenario": scenario.name,
         "files": {"color": COLOUR_FILE, "depth": DEPTH_FILE, "object_mask": MASK_FILE,
@@ -92,10 +93,9 @@ def write_goal_snapshot(simulation: Simulation, directory: Path, *, exposure_ev:
         "depth": "X along the optical axis (paper camera frame), uint16 millimetres, 0 = no surface",
         "encoding": scenario.camera.encoding,
         "exposure_ev": scenario.camera.exposure_ev if exposure_ev is None else exposure_ev,
-        "camera_height_m": simulation.camera_height_m,
-        "goal_camera_in_object": {"x": simulation.world.goal_camera_in_object.x,
-                                  "y": simulation.world.goal_camera_in_object.y,
-                                  "yaw_deg": math.degrees(simulation.world.goal_camera_in_object.yaw)},
+        "camera_height_m": simulation.physics.camera_height_m,
+        "goal_camera_in_object": {"x": goal_in_object.x, "y": goal_in_object.y,
+                                  "yaw_deg": math.degrees(goal_in_object.yaw)},
         "goal_camera_world": truth.camera._asdict(),
         "robot_world": truth.robot._asdict(),
         "object_world": truth.object._asdict(),

@@ -1,9 +1,9 @@
 """The simulated world: a room (floor, walls, ceiling) and a movable object made of textured boxes.
 
-Geometry only (plus the textures each face carries); the renderer draws it.
+Geometry, plus the textures each face carries; the renderer draws it.
 World frame: x, y on the floor, z up (interfaces/frames.py).  The object has
-its own frame and a pose in the world that changes over time (`ObjectTrack`);
-its boxes are axis-aligned in the object frame, which lets the renderer order
+its own frame and a pose in the world that changes over time (sim/physics.py,
+`ObjectTrack`); its boxes are axis-aligned in the object frame, which lets the renderer order
 them exactly (a separating plane between any two).
 
 Default object, "hospital_bed" (object frame: origin at the middle of the foot
@@ -20,10 +20,8 @@ from functools import cached_property
 import numpy as np
 import numpy.typing as npt
 
-from interfaces.frames import Pose2D, wrap_angle
-
 from sim import textures as tx
-from sim.scenario import BedConfig, Keyframe, RoomConfig, Scenario, Window
+from sim.scenario import BedConfig, RoomConfig, Scenario
 
 Vector = npt.NDArray[np.float64]
 UP: Vector = np.array([0.0, 0.0, 1.0])
@@ -160,65 +158,15 @@ def room(config: RoomConfig, seed: int, texels_per_m: float) -> tuple[Quad, ...]
     )
 
 
-def smoothstep(s: float) -> float:
-    """0 → 0, 1 → 1 with zero slope at both ends: a push that speeds up and slows down."""
-    s = min(max(s, 0.0), 1.0)
-    return s * s * (3.0 - 2.0 * s)
-
-
-class ObjectTrack:
-    """The object's pose over simulation time, and when it is hidden.
-
-    Between keyframes the pose moves along a straight line and turns by the
-    shorter way, both eased by `smoothstep`; before the first keyframe and after
-    the last the pose holds.
-    """
-
-    def __init__(self, keyframes: Sequence[Keyframe], hidden: Sequence[Window] = ()) -> None:
-        if not keyframes:
-            raise ValueError("an object track needs at least one keyframe")
-        self._times = [float(k.t_s) for k in keyframes]
-        self._poses = [k.pose() for k in keyframes]
-        self._hidden = tuple(hidden)
-
-    def pose_at(self, t_s: float) -> Pose2D:
-        times, poses = self._times, self._poses
-        if t_s <= times[0]:
-            return poses[0]
-        for index in range(1, len(times)):
-            if t_s < times[index]:
-                a, b = poses[index - 1], poses[index]
-                s = smoothstep((t_s - times[index - 1]) / (times[index] - times[index - 1]))
-                return Pose2D(a.x + s * (b.x - a.x), a.y + s * (b.y - a.y),
-                              wrap_angle(a.yaw + s * wrap_angle(b.yaw - a.yaw)))
-        return poses[-1]
-
-    def hidden_at(self, t_s: float) -> bool:
-        return any(window.contains(t_s) for window in self._hidden)
-
-
 @dataclass(frozen=True, eq=False)
 class World:
-    """The static room, the object's boxes (object frame), its track and the goal relative to it."""
+    """What is drawn: the static room and the object's boxes (object frame)."""
 
     background: tuple[Quad, ...]
     object_boxes: tuple[Box, ...]
-    track: ObjectTrack
-    goal_camera_in_object: Pose2D
 
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> "World":
         w = scenario.world
-        return cls(
-            background=room(w.room, w.texture_seed, w.background_texels_per_m),
-            object_boxes=hospital_bed(w.bed, w.texture_seed, w.object_texels_per_m),
-            track=ObjectTrack(scenario.object.keyframes, scenario.object.hidden),
-            goal_camera_in_object=scenario.goal.camera_in_object.pose(),
-        )
-
-    def object_pose(self, t_s: float) -> Pose2D:
-        return self.track.pose_at(t_s)
-
-    def goal_camera(self, t_s: float) -> Pose2D:
-        """The goal camera's world pose: it moves with the object."""
-        return self.object_pose(t_s).compose(self.goal_camera_in_object)
+        return cls(background=room(w.room, w.texture_seed, w.background_texels_per_m),
+                   object_boxes=hospital_bed(w.bed, w.texture_seed, w.object_texels_per_m))
