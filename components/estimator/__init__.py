@@ -21,6 +21,7 @@ from components.estimator.camera_model import (
     project_points,
 )
 from components.estimator.errors import EstimationError, Reason, Status
+from components.estimator import accelerated  # noqa: E402 - numba kernels (AVAILABLE says whether numba is there)
 
 __all__ = [
     "OPENCV_FROM_PAPER_AXES",

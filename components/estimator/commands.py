@@ -7,7 +7,7 @@ import argparse
 
 def _configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    parser.add_argument("--trials", type=int, default=200, help="scenes per (N, σ, outliers) row (default 200)")
+    parser.add_argument("--trials", type=int, default=300, help="scenes per (N, σ, outliers) row (default 300)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the scene generator (default 0)")
     parser.add_argument("--quick", action="store_true", help="N ∈ {10, 50}, σ ∈ {0, 1} only (for tests)")
     parser.add_argument(
