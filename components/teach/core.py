@@ -38,6 +38,12 @@ from interfaces.messages import CameraCalibration
 FloatArray = npt.NDArray[np.float64]
 UInt8Image = npt.NDArray[np.uint8]
 
+# Two-view tracking (track_into_second_view).
+_DEPTH_NEIGHBOURS = 5
+_MAX_SLIP_PX = 4.0
+_MAX_MATCH_DISAGREEMENT_PX = 3.0
+_MAX_FORWARD_BACKWARD_PX = 0.5
+
 # The reference is described once, off line: a bigger budget than a query's.
 DEFAULT_REFERENCE_FEATURES = FeatureSettings(max_features=2000)
 
@@ -68,7 +74,7 @@ class TeachSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     depth_edge_relative: Annotated[float, msgspec.Meta(ge=0.0)] = 0.02
     depth_scale_m: Annotated[float, msgspec.Meta(gt=0.0)] = 0.001
     depth_noise_per_m2: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
-    pixel_sigma: Annotated[float, msgspec.Meta(gt=0.0)] = 0.2
+    pixel_sigma: Annotated[float, msgspec.Meta(gt=0.0)] = 0.3
     max_relative_sigma: Annotated[float, msgspec.Meta(gt=0.0)] = 0.05
     max_residual_px: Annotated[float, msgspec.Meta(gt=0.0)] = 2.0
     min_features: Annotated[int, msgspec.Meta(ge=1)] = 10
@@ -210,9 +216,10 @@ def track_into_second_view(image_goal: UInt8Image, image_back: UInt8Image, candi
     quantisation (a pixel or more at coarse pyramid levels), which at a short
     baseline is a large depth error.  So every usable candidate is tracked from
     the goal image into the second one with pyramidal Lucas–Kanade, started at
-    its descriptor match when it has one and elsewhere where the median depth of
-    the matched points predicts it, and kept only when tracking back lands within
-    0.5 px of where it started and, if it had a match, within 3 px of that match.
+    its descriptor match when it has one and elsewhere where the depths of its
+    nearest matched neighbours predict it, and kept only when tracking back lands
+    within 0.5 px of where it started and it stayed within 3 px of its match (4 px
+    of the prediction when it had none).
     """
     import cv2
 
@@ -226,8 +233,12 @@ def track_into_second_view(image_goal: UInt8Image, image_back: UInt8Image, candi
     fx, fy = calibration.fx, calibration.fy
     preliminary = triangulate_planar(candidates.normalized[matched],
                                      _normalized_without_distortion(matched_px, calibration), motion, fx, fy)
-    good = np.isfinite(preliminary.depths) & (preliminary.depths > 0)
-    typical_depth = float(np.median(preliminary.depths[good])) if good.any() else 2.0
+    good = np.isfinite(preliminary.depths) & (preliminary.depths > 0) & \
+        (preliminary.residual_px < 3.0)
+    if good.sum() < 3:
+        return tracked, back
+    anchors, anchor_depths = matched[good], preliminary.depths[good]
+    typical_depth = float(np.median(anchor_depths))
     # The second view is about the goal view seen through the homography of a
     # fronto-parallel plane at the typical depth: warping the goal image by it
     # removes most of the scale change, which Lucas–Kanade (translation only) cannot model.
@@ -236,10 +247,18 @@ def track_into_second_view(image_goal: UInt8Image, image_back: UInt8Image, candi
     warped_goal = cv2.warpPerspective(goal_gray, homography, (back_gray.shape[1], back_gray.shape[0]),
                                       flags=cv2.INTER_LINEAR)
     start = cv2.perspectiveTransform(candidates.pixels[usable].reshape(-1, 1, 2), homography).reshape(-1, 2)
-    guess = start.copy()
+    # Each point starts where the median depth of its nearest matched neighbours puts it,
+    # and may move only a few pixels from there: Lucas–Kanade can otherwise slide along
+    # a repetitive texture to a wrong place that tracks back consistently.
+    gaps = np.linalg.norm(candidates.pixels[usable][:, None, :] - candidates.pixels[anchors][None, :, :], axis=2)
+    nearest = np.argsort(gaps, axis=1)[:, : min(_DEPTH_NEIGHBOURS, len(anchors))]
+    local_depth = np.median(anchor_depths[nearest], axis=1)
+    guess = _project_at_depths(candidates.normalized[usable], local_depth, motion, calibration)
+    allowed = np.full(len(usable), _MAX_SLIP_PX)
     position = {int(c): k for k, c in enumerate(usable)}
     for candidate, pixel in zip(matched, matched_px):
         guess[position[int(candidate)]] = pixel
+        allowed[position[int(candidate)]] = _MAX_MATCH_DISAGREEMENT_PX
     window = dict(winSize=(15, 15), maxLevel=2,
                   criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 0.01))
     start32 = start.astype(np.float32).reshape(-1, 1, 2)
@@ -250,10 +269,8 @@ def track_into_second_view(image_goal: UInt8Image, image_back: UInt8Image, candi
                                                         flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **window)
     forward, returned = forward.reshape(-1, 2).astype(np.float64), returned.reshape(-1, 2)
     ok = (status.ravel() == 1) & (status_back.ravel() == 1) & \
-        (np.linalg.norm(returned - start, axis=1) < 0.5) & np.isfinite(forward).all(axis=1)
-    for candidate, pixel in zip(matched, matched_px):
-        k = position[int(candidate)]
-        ok[k] &= bool(np.linalg.norm(forward[k] - pixel) < 3.0)
+        (np.linalg.norm(returned - start, axis=1) < _MAX_FORWARD_BACKWARD_PX) & np.isfinite(forward).all(axis=1) & \
+        (np.linalg.norm(forward - guess, axis=1) <= allowed)
     tracked[usable] = ok
     back[usable] = forward
     return tracked, back
@@ -264,6 +281,18 @@ def _normalized_without_distortion(pixels: FloatArray, calibration: CameraCalibr
     from components.estimator.camera_model import normalize_pixels
 
     return normalize_pixels(pinhole_camera(calibration), pixels)
+
+
+def _project_at_depths(reference_xy: FloatArray, depths: FloatArray, motion: RelativePose,
+                       calibration: CameraCalibration) -> FloatArray:
+    from components.camera.calibration_file import pinhole_camera
+    from components.estimator.camera_model import project_points
+    from interfaces.frames import rotation_about_camera_z
+
+    points = depths[:, None] * np.column_stack((np.ones(len(reference_xy)), reference_xy))
+    moved = points @ rotation_about_camera_z(motion.theta).T + np.array([motion.t_x, motion.t_y, 0.0])
+    moved[:, 0] = np.maximum(moved[:, 0], 1e-3)
+    return project_points(pinhole_camera(calibration), moved)
 
 
 def _plane_homography_px(depth: float, motion: RelativePose, calibration: CameraCalibration) -> FloatArray:
