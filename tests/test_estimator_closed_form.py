@@ -175,7 +175,7 @@ def test_collinear_points_raise_degenerate(name: str) -> None:
         "vertical line": np.column_stack((4 + 0 * t, 0.3 + 0 * t, -0.5 + t)),
         "horizontal line": np.column_stack((3 + 2 * t, -1 + 2 * t, 0.5 + 0 * t)),
         "oblique line": np.column_stack((3 + 2 * t, -1 + 2 * t, 0.5 - 0.3 * t)),
-        "vertical plane through the camera": np.column_stack((3 + 2 * t, 0.1 * (3 + 2 * t), np.sin(7 * t) * 0.4)),
+        "vertical plane through the camera": np.column_stack((3 + 2 * t, 0.1 * (3 + 2 * t), np.cos(7 * t) * 0.4)),
     }[name]
     with pytest.raises(EstimationError) as error:
         cf.closed_form_pose(*closed_form_inputs(points, (0.3, 0.4, -0.2)))
