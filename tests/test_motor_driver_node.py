@@ -87,7 +87,13 @@ class CommandStream:
 
 
 class Rig:
-    def __init__(self, **config_sections: dict) -> None:
+    """The driver (in this process, its own Zenoh session), a tester node, and axes on a virtual bus.
+
+    axes_factory(config, bus_kwargs) makes what answers on the bus (default: the fake axes); it must
+    already be listening when it returns, and be a context manager.
+    """
+
+    def __init__(self, axes_factory: Callable[..., object] | None = None, **config_sections: dict) -> None:
         self.robot = f"md-{uuid.uuid4().hex[:8]}"
         self.channel = f"md-{uuid.uuid4().hex[:8]}"
         document: dict = {"robot_id": self.robot, "can": {"interface": "virtual", "channel": self.channel,
@@ -99,7 +105,8 @@ class Rig:
         self.mapping = mapping_from_config(self.config)
         self.faults = Faults()
         port = free_port()
-        self.axes = BusAxes({"interface": "virtual", "channel": self.channel}).__enter__()
+        bus = {"interface": "virtual", "channel": self.channel}
+        self.axes = (axes_factory(self.config, bus) if axes_factory else BusAxes(bus)).__enter__()
         self.driver = MotorDriverProcess(self.config, ZenohSettings.isolated(listen=(f"tcp/127.0.0.1:{port}",)),
                                          bus_factory=self._open_bus, install_signal_handlers=False)
         self.exit_code: int | None = None

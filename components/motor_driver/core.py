@@ -231,6 +231,11 @@ class DriverCore:
         return (self._link_up and not self._estop_latched
                 and all(axis.phase is AxisPhase.READY for axis in self.axes.values()))
 
+    def command_deadline(self) -> float:
+        """When the command being followed times out (inf if none): the shell ticks then too,
+        so the stop goes out at the timeout itself rather than up to a period later."""
+        return self.shaper.expires_at()
+
     @property
     def estop_latched(self) -> bool:
         return self._estop_latched

@@ -6,8 +6,9 @@ Three threads around one lock on the core:
   Set_Input_Vel) are sent at once;
 - the receive thread: frames from the bus go to the core; it also owns opening,
   closing and reopening the bus (can_link.py);
-- the main thread: the fixed-rate loop (`timing.command_rate_hz`) — the core's
-  tick and its frames, WheelState and Odometry at `timing.publish_rate_hz`,
+- the main thread: the fixed-rate loop (`timing.command_rate_hz`, and once more
+  at the instant a command times out, so the stop is not late by up to a
+  period) — the core's tick and its frames, WheelState and Odometry at `timing.publish_rate_hz`,
   the health (ComponentStatus) when it changes, the counters.
 
 Frames are sent while holding the core's lock, so they leave in the order the
@@ -113,11 +114,15 @@ class MotorDriverProcess:
         try:
             while not self.node.stop_requested:
                 now = self._clock()
-                if now < next_tick:
-                    self.node.wait(next_tick - now)
+                with self._lock:
+                    # A hair after the deadline, so the command is stale when the tick looks.
+                    timeout_at = self.core.command_deadline() + 1e-4
+                if now < min(next_tick, timeout_at):
+                    self.node.wait(min(next_tick, timeout_at) - now)
                     continue
-                # A late tick is not made up for by a burst: the schedule moves on.
-                next_tick = max(next_tick + period, now + 0.5 * period)
+                if now >= next_tick:
+                    # A late tick is not made up for by a burst: the schedule moves on.
+                    next_tick = max(next_tick + period, now + 0.5 * period)
                 self._tick(now)
                 if now >= next_publish:
                     next_publish = max(next_publish + publish_period, now + 0.5 * publish_period)

@@ -108,6 +108,10 @@ class CommandShaper:
     def is_fresh(self, now: float) -> bool:
         return self._target is not None and now - self._target_time <= self.timeout_s
 
+    def expires_at(self) -> float:
+        """When the command being followed goes stale (inf when there is none)."""
+        return math.inf if self._target is None else self._target_time + self.timeout_s
+
     @property
     def current(self) -> Twist:
         return self._current

@@ -1,0 +1,179 @@
+"""The driver against the simulator's emulated ODrive axes and robot model (sim/odrive.py, sim/robot.py).
+
+`EmulatedRobot` puts the simulator's pure cores on a python-can bus the way the
+simulator's device thread does: physics advanced in 1 ms steps up to each
+frame's arrival, the emulated axes (watchdog included) driving the robot's two
+motors, heartbeats and encoder estimates when due.  Its robot pose is the
+ground truth the driver's odometry is scored against.  Here on python-can's
+in-process virtual bus, with the driver in this process; test_motor_driver_vcan.py
+uses the same helper on vcan0 with the driver as its own process.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import can
+import pytest
+
+from components.motor_driver.config import DriverConfig
+from interfaces.frames import Pose2D
+from sim.odrive import AxisTiming, EmulatedAxis, OdriveEmulator, RawFrame
+from sim.robot import DiffDriveRobot, DriveParams, MotorParams
+
+pytestmark = pytest.mark.zenoh
+
+
+class EmulatedRobot:
+    """The simulator's robot and its two emulated axes on a python-can bus, in a thread."""
+
+    def __init__(self, bus_kwargs: dict, config: DriverConfig, *, ideal: bool = True,
+                 watchdog_timeout_s: float = 0.5) -> None:
+        motor = MotorParams(time_constant_s=0.0 if ideal else 0.05, max_acceleration_turns_s2=1e6 if ideal else 40.0,
+                            max_velocity_turns_s=40.0)
+        from interfaces.diff_drive import DiffDriveGeometry
+
+        params = DriveParams(DiffDriveGeometry(config.geometry.wheel_radius_m, config.geometry.track_width_m),
+                             config.geometry.gear_ratio, config.axes.left_direction, config.axes.right_direction,
+                             motor)
+        self.robot = DiffDriveRobot(params, Pose2D(0.0, 0.0, 0.0))
+        now = time.monotonic()
+        timing = AxisTiming(watchdog_timeout_s=watchdog_timeout_s)
+        self.left = EmulatedAxis(config.axes.left_node_id, self.robot.left, timing, now)
+        self.right = EmulatedAxis(config.axes.right_node_id, self.robot.right, timing, now)
+        self.emulator = OdriveEmulator([self.left, self.right])
+        self.bus_kwargs = bus_kwargs
+        self.bus = can.Bus(**bus_kwargs)
+        self.lock = threading.Lock()
+        self.bus_errors = 0
+        self._last = now
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> "EmulatedRobot":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+        self.bus.shutdown()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                message = self.bus.recv(timeout=0.002)
+            except (can.CanError, OSError):
+                self._bus_fault()
+                continue
+            now = time.monotonic()
+            with self.lock:
+                self.robot.advance(now - self._last, 0.001)
+                self._last = now
+                replies = []
+                if message is not None and not message.is_error_frame:
+                    replies = self.emulator.handle(RawFrame(message.arbitration_id, bytes(message.data),
+                                                            message.is_extended_id, message.is_remote_frame), now)
+                outgoing = replies + self.emulator.due_frames(now)
+            for arbitration_id, data in outgoing:
+                try:
+                    self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False),
+                                  timeout=0.01)
+                except (can.CanError, OSError):
+                    self._bus_fault()
+                    break
+
+    def _bus_fault(self) -> None:
+        # The interface went down (a fault test): a real axis keeps running its watchdog,
+        # and so does this one; the socket is reopened when the interface is back.
+        self.bus_errors += 1
+        with self.lock:
+            now = time.monotonic()
+            self.robot.advance(now - self._last, 0.001)
+            self._last = now
+            self.emulator.due_frames(now)
+        time.sleep(0.02)
+        try:
+            self.bus.shutdown()
+            self.bus = can.Bus(**self.bus_kwargs)
+        except (can.CanError, OSError):
+            pass
+
+    def pose(self) -> Pose2D:
+        with self.lock:
+            return self.robot.pose
+
+    def moving(self) -> bool:
+        with self.lock:
+            # a lagged motor decays exponentially: 1e-9 turns/s is still
+            return max(abs(self.robot.left.velocity_turns_s), abs(self.robot.right.velocity_turns_s)) > 1e-9
+
+    def states(self) -> tuple[tuple[int, int], tuple[int, int]]:
+        """((state, error) left, (state, error) right)."""
+        with self.lock:
+            return ((int(self.left.state), int(self.left.error)), (int(self.right.state), int(self.right.error)))
+
+    def velocity_commands(self) -> int:
+        with self.lock:
+            return self.left.counters["velocity"] + self.right.counters["velocity"]
+
+
+# --- host acceptance: the driver in this process, the virtual bus ------------------------------
+
+
+def _drive(rig, robot: EmulatedRobot, command: tuple[float, float], seconds: float) -> None:  # noqa: ANN001
+    from tests.test_motor_driver_node import wait_until
+
+    rig.commands.command = command
+    time.sleep(seconds)
+    rig.commands.command = None
+    wait_until(lambda: not robot.moving(), what="the robot to stop after the commands stopped")
+    time.sleep(0.3)  # the last encoder estimates reach the driver
+
+
+def _odometry_matches_truth(rig, robot: EmulatedRobot) -> tuple[float, float]:  # noqa: ANN001
+    from tests.test_motor_driver_node import wait_until
+
+    truth = robot.pose()
+    steps = len(rig.odometry)
+    wait_until(lambda: len(rig.odometry) > steps or bool(rig.odometry) and rig.odometry[-1].v == 0.0,
+               10.0, "the odometry of the stopped robot")
+    odometry = rig.odometry[-1]
+    position_error = math.hypot(odometry.x - truth.x, odometry.y - truth.y)
+    heading_error = abs(math.remainder(odometry.yaw - truth.yaw, 2 * math.pi))
+    return position_error, heading_error
+
+
+@pytest.mark.parametrize(("ideal", "max_error_m", "max_error_deg"), [
+    (True, 1e-3, 0.1),  # ideal encoders and motors: the acceptance figure
+    (False, 5e-3, 0.5),  # the simulator's default motors (50 ms lag, 40 turns/s² limit)
+], ids=["ideal", "lagged-motors"])
+def test_straight_one_metre_then_a_quarter_turn_odometry_matches_the_simulated_robot(
+        ideal: bool, max_error_m: float, max_error_deg: float) -> None:
+    from interfaces.messages import ComponentHealth
+    from tests.test_motor_driver_node import Rig
+
+    rig = Rig(axes_factory=lambda config, bus: EmulatedRobot(bus, config, ideal=ideal))
+    try:
+        robot = rig.axes
+        rig.wait_health(ComponentHealth.OK, "ready")
+        assert robot.states() == ((8, 0), (8, 0))  # closed loop, no error
+        # 3.95 s of commands, the 0.2 s until the timeout stops it, less the ramp (31 mm): about 1 m
+        _drive(rig, robot, (0.25, 0.0), 3.95)
+        straight = robot.pose()
+        # the two Set_Input_Vel frames reach the axes one after the other: a trace of heading
+        assert straight.x == pytest.approx(1.0, abs=0.03) and abs(straight.y) < 1e-3
+        straight_errors = _odometry_matches_truth(rig, robot)
+        assert straight_errors[0] < max_error_m and math.degrees(straight_errors[1]) < max_error_deg
+        _drive(rig, robot, (0.0, math.pi / 4), 1.92)  # less the ramp (4.4°): about 90°
+        assert math.degrees(robot.pose().yaw - straight.yaw) == pytest.approx(90.0, abs=3.0)
+        position_error, heading_error = _odometry_matches_truth(rig, robot)
+        assert position_error < max_error_m and math.degrees(heading_error) < max_error_deg
+        print(f"odometry vs simulated robot: after {straight.x:.4f} m straight {straight_errors[0] * 1e6:.2f} µm, "
+              f"{math.degrees(straight_errors[1]) * 3600:.3f}″; after the turn "
+              f"({math.degrees(robot.pose().yaw - straight.yaw):.2f}°) {position_error * 1e6:.2f} µm, "
+              f"{math.degrees(heading_error) * 3600:.3f}″")
+    finally:
+        rig.close()
