@@ -31,3 +31,28 @@ def register(registry) -> None:  # noqa: ANN001 - components.cli.CommandRegistry
         _configure,
         _run,
     )
+    registry.add_runnable("estimator", "pose estimator: matcher/correspondences → estimator/pose, estimator/chained",
+                          _configure_node, _run_node)
+
+
+def _configure_node(parser: argparse.ArgumentParser) -> None:
+    from pathlib import Path
+
+    from interfaces import session
+
+    parser.add_argument("--config", type=Path, default=Path(__file__).with_name("default.toml"),
+                        help="estimator configuration (TOML); default components/estimator/default.toml")
+    session.add_arguments(parser)
+
+
+def _run_node(args: argparse.Namespace) -> int:
+    from components.config import ConfigError
+    from components.estimator.node import run_estimator
+    from components.node import configure_logging
+    from interfaces.session import settings_from_arguments
+
+    configure_logging()
+    try:
+        return run_estimator(args.config, settings_from_arguments(args))
+    except ConfigError as error:
+        raise SystemExit(f"estimator: {error}") from None
