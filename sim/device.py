@@ -74,9 +74,14 @@ def default_channel(interface: str) -> str | None:
     return None
 
 
-def only_loopback_interfaces(net_dir: Path = Path("/sys/class/net")) -> bool:
-    """True inside a private network namespace holding nothing but lo (and CAN devices)."""
-    names = [entry.name for entry in net_dir.iterdir()] if net_dir.is_dir() else []
+def only_loopback_interfaces(net_dev: Path = Path("/proc/self/net/dev")) -> bool:
+    """True inside a private network namespace holding nothing but lo (and CAN devices).
+
+    /proc/self/net/dev lists this process's own network namespace; /sys/class/net
+    would show the namespace sysfs was mounted in (the host's, after `unshare -n`).
+    """
+    lines = net_dev.read_text().splitlines()[2:] if net_dev.is_file() else []
+    names = [line.split(":", 1)[0].strip() for line in lines if ":" in line]
     others = [name for name in names if name != "lo" and not name.startswith(("vcan", "can"))]
     return not others
 
