@@ -27,7 +27,19 @@ MAX_PAYLOAD_BYTES = MAX_IMAGE_BYTES + 64 * 1024
 M = TypeVar("M", bound=msgspec.Struct)
 
 _TYPES_BY_NAME: dict[str, type[msgspec.Struct]] = {t.__name__: t for t in MESSAGE_TYPES}
-_ENCODER = msgspec.msgpack.Encoder()
+
+
+def _encode_extra(value: object) -> object:
+    """numpy scalars (np.float64, np.int32...) go on the wire as the Python numbers they are."""
+    item = getattr(value, "item", None)
+    if item is not None and type(value).__module__ == "numpy":
+        result = item()
+        if isinstance(result, (int, float, bool)):
+            return result
+    raise TypeError(f"cannot encode {type(value).__name__}")
+
+
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_encode_extra)
 _DECODERS: dict[type, msgspec.msgpack.Decoder] = {
     t: msgspec.msgpack.Decoder(t) for t in MESSAGE_TYPES
 }
@@ -72,7 +84,10 @@ def encode(message: msgspec.Struct) -> bytes:
     decoder = _DECODERS.get(message_type)
     if decoder is None:
         raise EncodeError(f"{message_type.__name__} is not a registered message type")
-    payload = _ENCODER.encode(message)
+    try:
+        payload = _ENCODER.encode(message)
+    except (TypeError, OverflowError) as error:
+        raise EncodeError(f"refusing to send {message_type.__name__}: {error}") from None
     try:
         decoder.decode(payload)
     except msgspec.ValidationError as error:

@@ -150,3 +150,15 @@ def test_fuzzed_payloads_decode_or_raise_decode_error(message_type: type[msgspec
         wire.encode(message)
 
     check()
+
+
+def test_numpy_scalars_are_sent_as_numbers_and_nan_still_refused() -> None:
+    import numpy as np
+
+    message = m.VelocityCommand(header=m.Header(stamp_ns=1), v=np.float64(0.5), omega=np.float32(-0.25))
+    decoded = wire.decode(wire.encode(message), m.VelocityCommand)
+    assert decoded.v == 0.5 and decoded.omega == -0.25 and type(decoded.v) is float
+    with pytest.raises(wire.EncodeError, match="finite"):
+        wire.encode(m.VelocityCommand(header=m.Header(stamp_ns=1), v=np.float64("nan"), omega=0.0))
+    with pytest.raises(wire.EncodeError, match="cannot encode"):
+        wire.encode(m.VelocityCommand(header=m.Header(stamp_ns=1), v=object(), omega=0.0))  # type: ignore[arg-type]
