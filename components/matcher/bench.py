@@ -1,0 +1,176 @@
+"""`objservo bench matcher`: per-frame time at 640×480 and matched counts, configurations side by side.
+
+For each configuration (ORB with each preprocessing, ORB with a bigger budget,
+SIFT, AKAZE when this OpenCV has it) a model is taught at the goal and query
+frames from several approach poses are matched at 0, −1 and +1 EV.  Printed:
+the per-frame time (median and p90 over --frames timed runs, split into
+detect / match / verify), the verified matches per pose at 0 EV, their sum at
+each exposure, and the fraction of matches within 3 px of the true projection.
+Scenes: "synthetic" (components/matcher/synthetic.py: a textured box) or
+"sim" (the simulator's renderer: its goal snapshot and the shipped starts).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from components.matcher.core import FeatureMatcher
+from components.matcher.features import FeatureSettings, FeatureType, Preprocessing, feature_available
+
+EXPOSURES = (0.0, -1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    feature: FeatureSettings
+    query_features: int
+
+
+CASES = (
+    Case("orb normalize (default)", FeatureSettings(max_features=2000), 1000),
+    Case("orb none", FeatureSettings(max_features=2000, preprocessing=Preprocessing.NONE), 1000),
+    Case("orb clahe", FeatureSettings(max_features=2000, preprocessing=Preprocessing.CLAHE), 1000),
+    Case("orb equalize", FeatureSettings(max_features=2000, preprocessing=Preprocessing.EQUALIZE), 1000),
+    Case("orb 3000/1500", FeatureSettings(max_features=3000), 1500),
+    Case("sift", FeatureSettings(type=FeatureType.SIFT, max_features=2000), 1000),
+    Case("akaze", FeatureSettings(type=FeatureType.AKAZE, max_features=2000), 1000),
+)
+
+
+@dataclass
+class Scene:
+    """A goal view with depth and mask, and query renderers: exposure → (image, true pixel function)."""
+
+    goal_image: np.ndarray
+    goal_mask: np.ndarray
+    goal_depth: np.ndarray
+    calibration: Any
+    queries: dict[str, Any]  # pose name → callable(ev) → (image, project(points_star) → pixels)
+
+
+def _synthetic_scene() -> Scene:
+    from components.camera.calibration_file import calibration_message
+    from components.matcher import synthetic
+    from interfaces.frames import RelativePose
+
+    intrinsics = synthetic.Intrinsics()
+    calibration = calibration_message(640, 480, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
+    scene = synthetic.bed_like_box(texture_px_per_m=1000) + [synthetic.background_wall()]
+    goal = synthetic.render_view(scene, intrinsics=intrinsics, noise_sigma=1.0, seed=1)
+    poses = {"far-left": RelativePose(0.1, 0.5, 0.2), "turned": RelativePose(-0.2, 1.0, -0.3),
+             "near": RelativePose(0.15, -0.6, 0.1)}
+
+    def query(pose: RelativePose):  # noqa: ANN202
+        view = synthetic.render_view(scene, pose, intrinsics, noise_sigma=1.0, seed=7)
+        return lambda ev: (synthetic.apply_exposure(view.image, ev, gamma=1.0),
+                           lambda points: synthetic.project(points, pose, intrinsics))
+
+    return Scene(goal.image, goal.object_mask(), goal.depth_m, calibration,
+                 {name: query(pose) for name, pose in poses.items()})
+
+
+def _sim_scene() -> Scene:
+    from components.camera.calibration_file import pinhole_camera
+    from components.estimator.camera_model import project_points
+    from interfaces.frames import rotation_about_camera_z
+    from interfaces.messages import Header
+    from sim.scenario import load_scenario
+    from sim.simulation import Simulation, calibration_message
+
+    teacher = Simulation(load_scenario("start_left"))
+    goal = teacher.snapshot_goal()
+    calibration = calibration_message(teacher.intrinsics, Header(stamp_ns=0, frame_id="camera"))
+    camera = pinhole_camera(calibration)
+
+    def query(name: str):  # noqa: ANN202
+        simulation = Simulation(load_scenario(name))
+        state = simulation.physics.frame_state()
+
+        def at(ev: float):  # noqa: ANN202
+            frame = simulation.render(state, exposure_ev=ev)
+            relative = frame.truth.relative
+
+            def truth(points: np.ndarray) -> np.ndarray:
+                moved = points @ rotation_about_camera_z(relative.theta).T + [relative.t_x, relative.t_y, 0.0]
+                return project_points(camera, moved)
+
+            return frame.image, truth
+
+        return at
+
+    return Scene(goal.image, goal.object_mask, goal.depth_m.astype(np.float64), calibration,
+                 {name: query(name) for name in ("start_left", "start_right", "start_far")})
+
+
+def _run_case(case: Case, scene: Scene, frames: int) -> dict[str, Any]:
+    from components.camera.calibration_file import pinhole_camera
+    from components.matcher.core import MatcherSettings
+    from components.teach.core import TeachSettings, teach_with_depth
+
+    model = teach_with_depth(scene.goal_image, scene.goal_mask, scene.goal_depth, scene.calibration,
+                             TeachSettings(feature=case.feature))
+    matcher = FeatureMatcher.for_model(model, MatcherSettings(max_features=case.query_features))
+    camera = pinhole_camera(scene.calibration)
+    counts: dict[float, dict[str, int]] = {ev: {} for ev in EXPOSURES}
+    good, total = 0, 0
+    for pose_name, render in scene.queries.items():
+        for ev in EXPOSURES:
+            image, truth = render(ev)
+            result = matcher.match(image, camera)
+            counts[ev][pose_name] = len(result)
+            if len(result):
+                errors = np.linalg.norm(truth(model.points()[result.reference_indices]) - result.pixels, axis=1)
+                good += int((errors < 3.0).sum())
+                total += len(result)
+    image, _ = next(iter(scene.queries.values()))(0.0)
+    timings = []
+    for _ in range(frames):
+        start = time.perf_counter()
+        result = matcher.match(image, camera)
+        timings.append((time.perf_counter() - start, result.timings_s))
+    totals = np.array([t for t, _ in timings]) * 1000.0
+    stages = {stage: float(np.median([s[stage] for _, s in timings]) * 1000.0) for stage in ("detect", "match", "verify")}
+    return {"case": case.name, "model_features": len(model), "query_features": case.query_features,
+            "ms_p50": float(np.median(totals)), "ms_p90": float(np.percentile(totals, 90)), "stages_ms_p50": stages,
+            "matched": {f"{ev:+.0f} EV": counts[ev] for ev in EXPOSURES},
+            "matched_sum": {f"{ev:+.0f} EV": sum(counts[ev].values()) for ev in EXPOSURES},
+            "within_3px": good / total if total else 0.0}
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    import cv2
+
+    scene = _sim_scene() if args.scene == "sim" else _synthetic_scene()
+    rows = []
+    for case in CASES:
+        if not feature_available(case.feature.type):
+            rows.append({"case": case.name, "skipped": f"{case.feature.type.value} is not in OpenCV {cv2.__version__}"})
+            continue
+        rows.append(_run_case(case, scene, args.frames))
+    document = {"bench": "matcher", "scene": args.scene, "image": "640x480", "frames": args.frames,
+                "opencv": cv2.__version__, "threads": cv2.getNumThreads(), "results": rows}
+    if args.json:
+        print(json.dumps(document, indent=2))
+        return 0
+    poses = list(scene.queries)
+    print(f"matcher bench, scene {args.scene}, 640x480, OpenCV {cv2.__version__}, {args.frames} timed frames")
+    print(f"{'configuration':26} {'model':>5} {'p50 ms':>7} {'p90 ms':>7} {'det/match/ver ms':>17}  "
+          + "  ".join(f"{p[:11]:>11}" for p in poses) + "   sum 0/-1/+1 EV   ≤3px")
+    for row in rows:
+        if "skipped" in row:
+            print(f"{row['case']:26} skipped: {row['skipped']}")
+            continue
+        stages = row["stages_ms_p50"]
+        per_pose = "  ".join(f"{row['matched']['+0 EV'][p]:>11}" for p in poses)
+        sums = row["matched_sum"]
+        print(f"{row['case']:26} {row['model_features']:>5} {row['ms_p50']:>7.1f} {row['ms_p90']:>7.1f} "
+              f"{stages['detect']:>6.1f}/{stages['match']:.1f}/{stages['verify']:.1f}  {per_pose}   "
+              f"{sums['+0 EV']:>4}/{sums['-1 EV']}/{sums['+1 EV']}   {row['within_3px']:.3f}")
+    return 0
