@@ -73,7 +73,9 @@ class Supervisor:
     # --- lifecycle -----------------------------------------------------------------
 
     def _start(self, child: _Running) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **child.spec.env)
+        # This interpreter's bin folder first: `objservo` in a launch file is this installation's.
+        path = os.pathsep.join([os.path.dirname(sys.executable), os.environ.get("PATH", "")])
+        env = dict(os.environ, PYTHONUNBUFFERED="1", PATH=path, **child.spec.env)
         try:
             process = subprocess.Popen(child.spec.command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                        stdin=subprocess.DEVNULL, env=env, cwd=child.spec.cwd,

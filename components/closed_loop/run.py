@@ -1,0 +1,184 @@
+"""`objservo sim SCENARIO --out DIR`: the whole simulated system, end to end, in separate processes.
+
+1. CAN transport: socketcan on vcan0 when this host has it; otherwise the run
+   re-executes itself in a private network namespace (`unshare -n`, loopback
+   only, a multicast route on lo) and uses python-can's udp_multicast bus
+   there; otherwise it stops with how to create vcan0. Zenoh runs on 127.0.0.1
+   in the same place, so a run inside a namespace cannot meet anything outside.
+2. Teaching: the simulator renders the goal view (colour, depth, object mask,
+   calibration) and `objservo teach` builds the reference model from it (sim
+   depth, or two views with a known baseline: `--teach two-view`).
+3. Configs for every component in DIR/config/, then deploy/launch/sim.toml runs
+   simulator, motor driver, camera source, matcher, estimator, controller and
+   the scorer, which ends the run and writes DIR/summary.json and DIR/trajectory.png.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from components.launcher.spec import load_launch
+from components.launcher.supervisor import Supervisor
+
+REPO_DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
+SIM_LAUNCH = REPO_DEPLOY / "launch" / "sim.toml"
+UDP_MULTICAST_GROUP = "239.74.163.2"  # python-can's default IPv4 group
+ENV_IN_NAMESPACE = "OBJSERVO_SIM_NETNS"
+
+VCAN_HELP = """\
+objservo sim needs a CAN bus for the emulated motor controllers, and found none:
+- this host has no usable vcan0, and
+- a private network namespace (for python-can's udp_multicast bus on loopback)
+  could not be made (`unshare -n` needs root or user namespaces).
+Create a virtual CAN interface and run again:
+    sudo modprobe vcan
+    sudo ip link add dev vcan0 type vcan
+    sudo ip link set up vcan0"""
+
+
+class SimRunError(RuntimeError):
+    pass
+
+
+@dataclass(frozen=True)
+class SimRunOptions:
+    scenario: str
+    out: Path
+    robot_id: str = "robot1"
+    speed: float = 1.0
+    transport: str = "auto"  # auto | socketcan | udp_multicast
+    teach: str = "depth"  # depth | two-view
+    two_view_baseline_m: float = 0.3
+    hold_s: float = 3.0
+    prepare_only: bool = False
+
+
+def objservo_command() -> list[str]:
+    """This installation's objservo command (the same interpreter and environment)."""
+    exe = Path(sys.executable).with_name("objservo")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "components.cli"]
+
+
+def socketcan_available(channel: str = "vcan0") -> bool:
+    try:
+        import can
+
+        bus = can.Bus(interface="socketcan", channel=channel)
+    except Exception:  # noqa: BLE001 - any failure means "not usable here"
+        return False
+    bus.shutdown()
+    return True
+
+
+def namespace_possible() -> bool:
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return False
+    flags = ["-n"] if os.geteuid() == 0 else ["-r", "-n"]
+    probe = subprocess.run(["unshare", *flags, "true"], capture_output=True)
+    return probe.returncode == 0
+
+
+def choose_transport(requested: str) -> str:
+    if os.environ.get(ENV_IN_NAMESPACE) == "1":
+        return "udp_multicast"
+    if requested in ("auto", "socketcan") and socketcan_available():
+        return "socketcan"
+    if requested == "socketcan":
+        raise SimRunError(VCAN_HELP)
+    if namespace_possible():
+        return "udp_multicast-netns"
+    raise SimRunError(VCAN_HELP)
+
+
+def reexec_in_namespace(argv: list[str]) -> int:
+    """Run this same command again inside a fresh network namespace with lo up and a multicast route."""
+    flags = ["-n"] if os.geteuid() == 0 else ["-r", "-n"]
+    inner = ("ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$@\"")
+    env = dict(os.environ, **{ENV_IN_NAMESPACE: "1"})
+    print("objservo sim: no SocketCAN here; running in a private network namespace "
+          "(python-can udp_multicast on lo)", flush=True)
+    return subprocess.run(["unshare", *flags, "sh", "-c", inner, "sh", *argv], env=env).returncode
+
+
+def _run(command: list[str], what: str) -> None:
+    result = subprocess.run(command, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise SimRunError(f"{what} failed ({result.returncode}):\n{result.stdout}\n{result.stderr}")
+    print(result.stdout.strip(), flush=True)
+
+
+def teach(options: SimRunOptions, config_dir: Path) -> Path:
+    teach_dir = options.out / "teach"
+    objservo = objservo_command()
+    _run([*objservo, "sim-world", options.scenario, "--snapshot-goal", str(teach_dir)], "goal snapshot")
+    model = config_dir / "model.npz"
+    if options.teach == "depth":
+        _run([*objservo, "teach", str(teach_dir / "color.png"), "--calibration", str(teach_dir / "calibration.yaml"),
+              "--mask", str(teach_dir / "object_mask.png"), "--depth", str(teach_dir / "depth_mm.png"),
+              "--depth-kind", "sim", "--out", str(model)], "teaching from sim depth")
+    else:
+        back_dir = options.out / "teach_back"
+        _run([*objservo, "sim-world", options.scenario, "--snapshot-goal", str(back_dir),
+              "--snapshot-back", str(options.two_view_baseline_m)], "snapshot after driving back")
+        _run([*objservo, "teach", "--two-view", str(teach_dir / "color.png"), str(back_dir / "color.png"),
+              "--baseline", str(options.two_view_baseline_m), "--calibration", str(teach_dir / "calibration.yaml"),
+              "--mask", str(teach_dir / "object_mask.png"), "--out", str(model)], "two-view teaching")
+    shutil.copy(teach_dir / "calibration.yaml", config_dir / "calibration.yaml")
+    return model
+
+
+def write_configs(config_dir: Path, robot_id: str, can_interface: str, can_channel: str) -> None:
+    """Minimal configs: every key not written takes the component's documented default."""
+    files = {
+        "camera.toml": f'robot_id = "{robot_id}"\nbackend = "sim"\ncalibration = "calibration.yaml"\n',
+        "matcher.toml": f'robot_id = "{robot_id}"\nmodel = "model.npz"\nstamp_clock = "source"\n',
+        "estimator.toml": f'robot_id = "{robot_id}"\nmodel = "model.npz"\n',
+        "controller.toml": f'robot_id = "{robot_id}"\nlaw = "practical"\n',
+        "motor_driver.toml": (f'robot_id = "{robot_id}"\n[can]\ninterface = "{can_interface}"\n'
+                              f'channel = "{can_channel}"\n'),
+    }
+    for name, text in files.items():
+        (config_dir / name).write_text(text)
+
+
+def scenario_timing(scenario_name: str) -> tuple[float, float]:
+    """(duration_s, not_before_s): the run may end early only after the scenario's last event."""
+    from sim.scenario import load_scenario
+
+    scenario = load_scenario(scenario_name)
+    events = [0.0]
+    events += [k.t_s for k in scenario.object.keyframes]
+    events += [window.end_s for window in scenario.object.hidden]
+    return float(scenario.scenario.duration_s), max(events)
+
+
+def run_simulation(options: SimRunOptions, argv: list[str]) -> int:
+    transport = choose_transport(options.transport)
+    if transport == "udp_multicast-netns":
+        return reexec_in_namespace(argv)
+    can_interface, can_channel = (("socketcan", "vcan0") if transport == "socketcan"
+                                  else ("udp_multicast", UDP_MULTICAST_GROUP))
+    label = "socketcan:vcan0" if transport == "socketcan" else "udp_multicast:netns-lo"
+    print(f"objservo sim: CAN transport {label}", flush=True)
+    options.out.mkdir(parents=True, exist_ok=True)
+    config_dir = options.out / "config"
+    config_dir.mkdir(exist_ok=True)
+    teach(options, config_dir)
+    write_configs(config_dir, options.robot_id, can_interface, can_channel)
+    duration, not_before = scenario_timing(options.scenario)
+    variables = {"out": str(options.out.resolve()), "scenario": options.scenario, "robot": options.robot_id,
+                 "speed": str(options.speed), "can_interface": can_interface, "can_channel": can_channel,
+                 "duration": str(duration), "not_before": str(not_before), "transport": label}
+    (options.out / "run.json").write_text(json.dumps({"variables": variables, "hold_s": options.hold_s}, indent=2))
+    spec = load_launch(SIM_LAUNCH, variables)
+    if options.prepare_only:
+        print(f"prepared {options.out}; run: objservo launch {SIM_LAUNCH} "
+              + " ".join(f"--set {k}={v}" for k, v in variables.items()) + " --until scorer")
+        return 0
+    return Supervisor(spec, until="scorer").run()

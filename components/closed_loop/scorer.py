@@ -1,0 +1,85 @@
+"""The scorer's process: watches ground truth, poses and CAN sends; writes summary.json and the plot.
+
+It ends the run (the launcher's --until process): when the robot has been parked
+within tolerance for `hold_s` of simulation time after `not_before_s` (the
+scenario's last event), when simulation time reaches `duration_s`, or when no
+ground truth arrived for `silence_s` of wall time (the simulator is gone). Its exit
+status is 0 when the run converged, 1 when it did not, 2 when it saw no frames.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from components.closed_loop.plot import write_trajectory_plot
+from components.closed_loop.scoring import RunScore, Tolerance
+from components.node import Node
+from interfaces.keys import DRIVER_WHEEL_COMMAND, ESTIMATOR_POSE, SIM_GROUND_TRUTH
+from interfaces.messages import ComponentHealth
+from interfaces.session import ZenohSettings
+
+
+@dataclass(frozen=True)
+class ScorerOptions:
+    out: Path
+    robot_id: str
+    duration_s: float
+    not_before_s: float = 0.0
+    hold_s: float = 3.0
+    silence_s: float = 20.0
+    tolerance: Tolerance = Tolerance()
+    can_transport: str = "unknown"
+    title: str = "objservo simulated run"
+
+
+def run_scorer(options: ScorerOptions, settings: ZenohSettings) -> int:
+    score = RunScore(tolerance=options.tolerance)
+    lock = threading.Lock()
+    last_truth = time.monotonic()
+
+    def on_truth(message: object) -> None:
+        nonlocal last_truth
+        with lock:
+            score.add_truth(message)  # type: ignore[arg-type]
+            last_truth = time.monotonic()
+
+    def locked(method):  # noqa: ANN001, ANN202
+        def call(message: object) -> None:
+            with lock:
+                method(message)
+        return call
+
+    reason = "stopped"
+    with Node("scorer", options.robot_id, settings) as node:
+        node.subscribe(SIM_GROUND_TRUTH, on_truth)
+        node.subscribe(ESTIMATOR_POSE, locked(score.add_pose))
+        node.subscribe(DRIVER_WHEEL_COMMAND, locked(score.add_wheel_command))
+        node.set_health(ComponentHealth.OK)
+        while not node.wait(0.2):
+            with lock:
+                now_s = score.sim_time_s
+                parked_for = score.parked_for_s()
+                silent = time.monotonic() - last_truth
+            if now_s >= options.duration_s:
+                reason = "duration reached"
+                break
+            if now_s >= options.not_before_s and parked_for >= options.hold_s:
+                reason = f"parked for {parked_for:.1f} s"
+                break
+            if silent > options.silence_s:
+                reason = f"no ground truth for {silent:.0f} s"
+                break
+        with lock:
+            summary = score.summary(options.can_transport)
+    summary["ended"] = reason
+    options.out.mkdir(parents=True, exist_ok=True)
+    (options.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_trajectory_plot(score, options.out / "trajectory.png", options.title)
+    print(json.dumps(summary), flush=True)
+    if not summary["frames"]:
+        return 2
+    return 0 if summary["converged"] else 1

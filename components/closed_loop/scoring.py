@@ -1,0 +1,184 @@
+"""Scoring a simulated parking run from the simulator's ground truth (never from the estimate).
+
+Pure: the scorer node feeds it messages, tests feed it synthetic ones.
+
+- position error: distance between the camera and the goal camera, |(t_x, t_y)|
+  of the true relative pose; heading error: |θ|; both at the last frame;
+- time to park: the first simulation time after which both errors stay within
+  the tolerance until the end (None: never), measured from the scenario's start,
+  or from the last time the object moved for a re-convergence;
+- path length: the robot's travelled distance from ground-truth positions;
+- frames: ground-truth frames seen; frames with the object matched: poses the
+  estimator marked valid;
+- latency: from the camera frame's publication (wall clock, GroundTruth.wall_stamp_ns)
+  to the motor driver's CAN send of a command derived from it
+  (WheelCommand.header.stamp_ns, wall clock), matched by the camera stamp;
+- stop after loss: for each window in which the object was hidden, how long
+  after the loss the robot's speed fell below `stopped_speed` (simulation time).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from interfaces.messages import GroundTruth, RelativePoseEstimate, WheelCommand
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    position_m: float = 0.01
+    heading_deg: float = 0.5
+
+
+@dataclass
+class TrajectorySample:
+    t_s: float
+    x: float
+    y: float
+    yaw: float
+    object_x: float
+    object_y: float
+    object_yaw: float
+    goal_x: float
+    goal_y: float
+    goal_yaw: float
+    position_error_m: float
+    heading_error_deg: float
+    visible: bool
+
+
+@dataclass
+class RunScore:
+    """Accumulates one run. `t_s` is simulation time since the first ground-truth frame."""
+
+    tolerance: Tolerance = field(default_factory=Tolerance)
+    stopped_speed_m_s: float = 0.01
+    samples: list[TrajectorySample] = field(default_factory=list)
+    valid_poses: int = 0
+    poses: int = 0
+    latencies_ms: list[float] = field(default_factory=list)
+    _t0_ns: int | None = None
+    _frame_wall_ns: dict[int, int] = field(default_factory=dict)
+    _latency_seen: set[int] = field(default_factory=set)
+
+    def add_truth(self, truth: GroundTruth) -> None:
+        stamp = truth.header.stamp_ns
+        if self._t0_ns is None:
+            self._t0_ns = stamp
+        if truth.wall_stamp_ns:
+            self._frame_wall_ns[stamp] = truth.wall_stamp_ns
+            if len(self._frame_wall_ns) > 4096:  # a command derives from a recent frame
+                for old in sorted(self._frame_wall_ns)[:1024]:
+                    del self._frame_wall_ns[old]
+        self.samples.append(TrajectorySample(
+            t_s=(stamp - self._t0_ns) * 1e-9, x=truth.robot.x, y=truth.robot.y, yaw=truth.robot.yaw,
+            object_x=truth.object.x, object_y=truth.object.y, object_yaw=truth.object.yaw,
+            goal_x=truth.goal_camera.x, goal_y=truth.goal_camera.y, goal_yaw=truth.goal_camera.yaw,
+            position_error_m=math.hypot(truth.t_x, truth.t_y),
+            heading_error_deg=abs(math.degrees(truth.theta)), visible=truth.object_visible))
+
+    def add_pose(self, pose: RelativePoseEstimate) -> None:
+        self.poses += 1
+        self.valid_poses += int(pose.valid)
+
+    def add_wheel_command(self, command: WheelCommand) -> None:
+        """The first CAN send derived from each camera frame gives that frame's latency."""
+        source = command.header.source_stamp_ns
+        if source == 0 or source in self._latency_seen:
+            return
+        published = self._frame_wall_ns.get(source)
+        if published is None:
+            return
+        self._latency_seen.add(source)
+        self.latencies_ms.append((command.header.stamp_ns - published) * 1e-6)
+
+    @property
+    def sim_time_s(self) -> float:
+        return self.samples[-1].t_s if self.samples else 0.0
+
+    def within_tolerance(self, sample: TrajectorySample) -> bool:
+        return (sample.position_error_m <= self.tolerance.position_m
+                and sample.heading_error_deg <= self.tolerance.heading_deg)
+
+    def last_object_motion_s(self) -> float:
+        """Simulation time when the object last moved (0 if it never did)."""
+        last = 0.0
+        for previous, sample in zip(self.samples, self.samples[1:]):
+            moved = (abs(sample.object_x - previous.object_x) + abs(sample.object_y - previous.object_y)
+                     + abs(sample.object_yaw - previous.object_yaw))
+            if moved > 1e-9:
+                last = sample.t_s
+        return last
+
+    def time_to_park_s(self) -> float | None:
+        """First time after which the error stays in tolerance to the end (after the object's last move)."""
+        if not self.samples or not self.within_tolerance(self.samples[-1]):
+            return None
+        since = self.last_object_motion_s()
+        parked_at = self.samples[-1].t_s
+        for sample in reversed(self.samples):
+            if sample.t_s < since or not self.within_tolerance(sample):
+                break
+            parked_at = sample.t_s
+        return parked_at
+
+    def parked_for_s(self) -> float:
+        """How long the error has been within tolerance, up to now."""
+        parked = self.time_to_park_s()
+        return 0.0 if parked is None else self.sim_time_s - parked
+
+    def path_length_m(self) -> float:
+        if len(self.samples) < 2:
+            return 0.0
+        xy = np.array([(s.x, s.y) for s in self.samples])
+        return float(np.sum(np.hypot(*np.diff(xy, axis=0).T)))
+
+    def stop_delays_after_loss_s(self) -> list[float | None]:
+        """For each hidden window: time from the loss to the robot's speed below stopped_speed."""
+        delays: list[float | None] = []
+        index = 1
+        n = len(self.samples)
+        while index < n:
+            if self.samples[index - 1].visible and not self.samples[index].visible:
+                lost_at = self.samples[index].t_s
+                delay: float | None = None
+                j = index
+                while j + 1 < n and not self.samples[j].visible:
+                    a, b = self.samples[j], self.samples[j + 1]
+                    dt = b.t_s - a.t_s
+                    if dt > 0 and math.hypot(b.x - a.x, b.y - a.y) / dt < self.stopped_speed_m_s \
+                            and abs(b.yaw - a.yaw) / dt < 0.01:
+                        delay = a.t_s - lost_at
+                        break
+                    j += 1
+                delays.append(delay)
+                index = j
+            index += 1
+        return delays
+
+    def summary(self, can_transport: str) -> dict[str, object]:
+        last = self.samples[-1] if self.samples else None
+        time_to_park = self.time_to_park_s()
+        latencies = np.array(self.latencies_ms)
+        return {
+            "converged": time_to_park is not None,
+            "final_position_error_m": None if last is None else last.position_error_m,
+            "final_heading_error_deg": None if last is None else last.heading_error_deg,
+            "time_to_park_s": time_to_park,
+            "path_length_m": self.path_length_m(),
+            "frames": len(self.samples),
+            "frames_with_object_matched": self.valid_poses,
+            "poses": self.poses,
+            "latency_ms": {
+                "p50": float(np.percentile(latencies, 50)) if latencies.size else None,
+                "p99": float(np.percentile(latencies, 99)) if latencies.size else None,
+                "samples": int(latencies.size),
+            },
+            "stop_after_loss_s": self.stop_delays_after_loss_s(),
+            "sim_time_s": self.sim_time_s,
+            "tolerance": {"position_m": self.tolerance.position_m, "heading_deg": self.tolerance.heading_deg},
+            "can_transport": can_transport,
+        }
