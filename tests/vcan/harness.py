@@ -40,6 +40,7 @@ from typing import TextIO
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 INIT_SCRIPT = Path(__file__).with_name("uml_init.sh")
+XSTATE_SHIM_SOURCE = Path(__file__).with_name("uml_xstate_shim.c")
 VCAN_CHANNEL = "vcan0"
 
 UML_BINARY = Path("/usr/bin/linux.uml")
@@ -195,6 +196,25 @@ def prepare_run_dir(
     )
 
 
+def build_xstate_shim(run_dir: Path) -> Path | None:
+    """Compile uml_xstate_shim.c (LD_PRELOAD for UML) into run_dir; None when no C compiler is here.
+
+    UML 6.1 cannot restore a guest process's registers on a host whose XSAVE
+    area outgrows its buffer (Intel AMX): every guest process dies of SIGSEGV
+    and the kernel panics at init.  The shim completes the short ptrace call;
+    elsewhere it passes every call through unchanged.
+    """
+    compiler = shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        return None
+    library = run_dir / "uml_xstate_shim.so"
+    result = subprocess.run([compiler, "-O2", "-shared", "-fPIC", "-o", str(library), str(XSTATE_SHIM_SOURCE), "-ldl"],
+                            capture_output=True, text=True)
+    if result.returncode != 0:
+        raise HarnessError(f"cannot compile {XSTATE_SHIM_SOURCE.name}: {result.stderr.strip()}")
+    return library
+
+
 def uml_command_line(kernel: UmlKernel, run_dir: Path, mem: str) -> list[str]:
     """argv booting the host root read-write, the console on our stdout, kernel chatter quiet."""
     return [
@@ -282,6 +302,9 @@ def run_in_uml(
     run_dir = Path(tempfile.mkdtemp(prefix="objservo-uml-", dir=base))
     command = [str(python), "-m", "pytest", "--color=no", "-p", "no:cacheprovider", *pytest_args]
     prepare_run_dir(run_dir, kernel, command, inner_environment(run_dir, python, env), cwd)
+    shim = build_xstate_shim(run_dir)
+    if shim is not None:
+        uml_env["LD_PRELOAD"] = " ".join(filter(None, [str(shim), uml_env.get("LD_PRELOAD", "")]))
 
     console_log = run_dir / "console.log"
     kernel_log = run_dir / "uml-stderr.log"
