@@ -2,7 +2,8 @@
 
 Each motor follows its velocity setpoint (turns/s at the motor, what an ODrive
 axis is commanded) through a first-order lag, then an acceleration limit, then
-a speed limit.  Time advances in physics steps; within a step the motor speed
+a speed limit; within SETTLED_TURNS_S of the setpoint it is at the setpoint
+(so a stopped motor is stopped, not creeping for ever).  Time advances in physics steps; within a step the motor speed
 is held (zero-order hold), so both wheels turn at constant speed and the body
 moves along an exact arc (interfaces/diff_drive.py, `pose_increment`): with
 constant setpoints the path is an exact circle whatever the step.
@@ -23,6 +24,9 @@ from interfaces.frames import Pose2D
 from sim.scenario import MotorConfig, RobotConfig
 
 TWO_PI = 2.0 * math.pi
+# Closer than this to its setpoint, a motor is at it: an exponential lag never arrives, a motor does
+# (1e-6 turns/s is 5e-8 m/s at the wheel with the default gearing).
+SETTLED_TURNS_S = 1e-6
 
 
 class SimulationInputError(ValueError):
@@ -73,7 +77,10 @@ class Motor:
         max_change = params.max_acceleration_turns_s2 * dt
         change = min(max(target - self.velocity_turns_s, -max_change), max_change)
         limit = params.max_velocity_turns_s
-        self.velocity_turns_s = min(max(self.velocity_turns_s + change, -limit), limit)
+        velocity = self.velocity_turns_s + change
+        if abs(velocity - self._setpoint) < SETTLED_TURNS_S:
+            velocity = self._setpoint
+        self.velocity_turns_s = min(max(velocity, -limit), limit)
         rotation = self.velocity_turns_s * dt
         self.position_turns += rotation
         return rotation

@@ -420,6 +420,17 @@ def test_command_timeout_sends_zero_within_timeout_plus_one_period() -> None:
     assert bench.core.counters["command_timeouts"] == 1
 
 
+def test_ticking_at_the_command_deadline_stops_at_the_timeout_itself() -> None:
+    bench = Bench()
+    bench.run(0.3)
+    bench.deliver(bench.core.on_velocity_command(0.3, 0.0, bench.now))
+    received = bench.now
+    assert bench.core.command_deadline() == pytest.approx(received + 0.2)
+    frames = bench.core.tick(bench.core.command_deadline() + 1e-4)
+    assert [f.velocity_turns_s for f in frames if isinstance(f, oc.SetInputVel)] == [0.0, 0.0]
+    assert bench.core.command_deadline() == math.inf
+
+
 def test_one_axis_error_stops_both_wheels_and_a_watchdog_expiry_recovers_by_itself() -> None:
     bench = Bench()
     bench.run(0.3)

@@ -252,9 +252,14 @@ def test_garbage_on_the_command_key_and_on_the_bus_is_counted_never_sent(rig: Ri
                what="the rejected payloads to be counted")
     counters = rig.statuses[-1].counters
     assert counters.get("can_rx_malformed", 0) + counters.get("can_rx_unknown", 0) > 500
-    sent = [oc.decode(m.arbitration_id, bytes(m.data)) for m in list(rig.faults.sent)]
-    velocities = [f.velocity_turns_s for f in sent if isinstance(f, oc.SetInputVel)]
-    assert len(velocities) > 50 and all(math.isfinite(v) and abs(v) <= 20.0 for v in velocities)
+
+    def velocities() -> list[float]:
+        sent = [oc.decode(m.arbitration_id, bytes(m.data)) for m in list(rig.faults.sent)]
+        return [f.velocity_turns_s for f in sent if isinstance(f, oc.SetInputVel)]
+
+    # The driver kept its fixed-rate stream going through the noise (how many by now depends on load).
+    wait_until(lambda: len(velocities()) > 50, what="the Set_Input_Vel stream to go on")
+    assert all(math.isfinite(v) and abs(v) <= 20.0 for v in velocities())
     assert rig.driver._receiver.is_alive()  # noqa: SLF001 - it survived
 
 

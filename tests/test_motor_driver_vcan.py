@@ -1,0 +1,427 @@
+"""The motor driver's acceptance on a real SocketCAN vcan0 (run through tests/run.sh / the UML harness).
+
+The driver runs as its own process (`objservo run motor_driver`), the test
+talks to it over Zenoh on explicit 127.0.0.1 endpoints, the simulator's
+emulated axes and robot model answer on vcan0 (tests/test_motor_driver_sim.py's
+EmulatedRobot), and what the driver put on the bus is checked from a
+`candump -L vcan0` capture decoded with cantools and the DBC — independently of
+the driver's own encoding path.  Inside User-Mode Linux everything is much
+slower: each test is small and its waits are generous.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import os
+import random
+import re
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import cantools
+import msgspec
+import pytest
+
+from components.node import Node
+from interfaces.keys import CONTROLLER_CMD_VEL, DRIVER_ODOMETRY, status_topic
+from interfaces.messages import ComponentHealth, ComponentStatus, Header, Odometry, VelocityCommand
+from interfaces.session import ZenohSettings
+from tests.test_motor_driver_node import CommandStream, free_port, wait_until
+from tests.test_motor_driver_sim import EmulatedRobot
+
+pytestmark = [pytest.mark.vcan, pytest.mark.zenoh, pytest.mark.timeout(600)]
+
+REPO = Path(__file__).resolve().parents[1]
+DBC = REPO / "interfaces" / "odrive_cansimple.dbc"
+OBJSERVO = shutil.which("objservo", path=str(Path(sys.executable).parent)) or "objservo"
+WAIT_S = 120.0  # UML is 10-200x slower than the host
+CHANNEL = "vcan0"
+PROBE_ID = 0x7FF
+SET_INPUT_VEL = 0x0D
+
+# The geometry the tests configure, restated here so expected values do not come from the driver.
+RADIUS, TRACK, GEAR, LEFT_DIR, RIGHT_DIR = 0.08, 0.40, 10.0, 1, -1
+CANDUMP_LINE = re.compile(r"\((?P<stamp>\d+\.\d+)\) (?P<channel>\S+) (?P<id>[0-9A-F]{3}|[0-9A-F]{8})#(?P<data>\S*)")
+
+
+def float32(value: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", value))[0]
+
+
+def expected_motor_turns_s(v: float, omega: float) -> tuple[float, float]:
+    """Set_Input_Vel (left, right) for (v, ω), from the kinematics written out here."""
+    left_wheel_rad_s = (v - omega * TRACK / 2) / RADIUS
+    right_wheel_rad_s = (v + omega * TRACK / 2) / RADIUS
+    to_motor = GEAR / (2 * math.pi)
+    return float32(LEFT_DIR * left_wheel_rad_s * to_motor), float32(RIGHT_DIR * right_wheel_rad_s * to_motor)
+
+
+@dataclass(frozen=True)
+class Captured:
+    stamp: float
+    arbitration_id: int
+    data: bytes
+
+    @property
+    def node_id(self) -> int:
+        return self.arbitration_id >> 5
+
+    @property
+    def cmd_id(self) -> int:
+        return self.arbitration_id & 0x1F
+
+
+class Capture:
+    """`candump -L vcan0` to a file while the test runs."""
+
+    def __init__(self, directory: Path) -> None:
+        self.path = directory / f"candump-{uuid.uuid4().hex[:6]}.log"
+        self._file = self.path.open("w")
+        self._process = subprocess.Popen(["candump", "-L", CHANNEL], stdout=self._file, stderr=subprocess.PIPE)
+        with can.Bus(interface="socketcan", channel=CHANNEL) as probe:
+            deadline = time.monotonic() + WAIT_S
+            while PROBE_ID not in {f.arbitration_id for f in self._read()}:
+                assert time.monotonic() < deadline, "candump never showed the probe frame"
+                probe.send(can.Message(arbitration_id=PROBE_ID, is_extended_id=False, data=b"probe"))
+                time.sleep(0.1)
+
+    def _read(self) -> list[Captured]:
+        if not self._file.closed:
+            self._file.flush()
+        frames = []
+        for line in self.path.read_text().splitlines():
+            match = CANDUMP_LINE.fullmatch(line.strip())
+            if match and len(match["id"]) == 3:
+                frames.append(Captured(float(match["stamp"]), int(match["id"], 16), bytes.fromhex(match["data"])))
+        return frames
+
+    def stop(self) -> list[Captured]:
+        """Every standard-id frame captured (the probes excluded)."""
+        time.sleep(0.2)
+        self._process.send_signal(signal.SIGINT)
+        try:
+            self._process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+            self._process.wait()
+        self._file.close()
+        return [f for f in self._read() if f.arbitration_id != PROBE_ID]
+
+
+def set_input_vel(frames: list[Captured], node_id: int) -> list[tuple[float, float]]:
+    """(stamp, Input_Vel) of the node's Set_Input_Vel frames, decoded by cantools from the DBC."""
+    database = cantools.database.load_file(str(DBC))
+    message = database.get_message_by_frame_id(SET_INPUT_VEL)
+    return [(f.stamp, message.decode(f.data)["Input_Vel"]) for f in frames
+            if f.node_id == node_id and f.cmd_id == SET_INPUT_VEL]
+
+
+class DriverUnderTest:
+    """`objservo run motor_driver` on vcan0, and a Zenoh node that talks to it."""
+
+    def __init__(self, directory: Path, **sections: dict) -> None:
+        self.robot = f"vc-{uuid.uuid4().hex[:8]}"
+        self.port = free_port()
+        tables = {"can": {"interface": "socketcan", "channel": CHANNEL},
+                  "geometry": {"wheel_radius_m": RADIUS, "track_width_m": TRACK, "gear_ratio": GEAR},
+                  "axes": {"left_direction": LEFT_DIR, "right_direction": RIGHT_DIR},
+                  "timing": {"status_period_s": 0.25}}
+        for name, values in sections.items():
+            tables.setdefault(name, {}).update(values)
+        lines = [f'robot_id = "{self.robot}"']
+        for name, values in tables.items():
+            lines.append(f"[{name}]")
+            lines += [f"{key} = {json.dumps(value)}" for key, value in values.items()]
+        self.config_path = directory / f"driver-{self.robot}.toml"
+        self.config_path.write_text("\n".join(lines) + "\n")
+        from components.motor_driver.config import load_config
+
+        self.config = load_config(self.config_path)
+        self.log_path = directory / f"driver-{self.robot}.log"
+        self._log = self.log_path.open("w")
+        self.process = subprocess.Popen(
+            [OBJSERVO, "run", "motor_driver", "--config", str(self.config_path), "--log-level", "WARNING",
+             "--listen", f"tcp/127.0.0.1:{self.port}", "--no-scouting"],
+            stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.node = Node("tester", self.robot,
+                         ZenohSettings.isolated(listen=(), connect=(f"tcp/127.0.0.1:{self.port}",)),
+                         install_signal_handlers=False)
+        self.statuses: list[ComponentStatus] = []
+        self.odometry: list[Odometry] = []
+        self.node.subscribe(status_topic("motor_driver"), self.statuses.append)
+        self.node.subscribe(DRIVER_ODOMETRY, self.odometry.append)
+        self.commands = CommandStream(self.node)
+
+    def wait_health(self, health: ComponentHealth, contains: str = "", timeout_s: float = WAIT_S) -> str:
+        def matches() -> bool:
+            assert self.process.poll() is None, f"the driver exited: {self.log_path.read_text()[-2000:]}"
+            return bool(self.statuses) and self.statuses[-1].health is health and contains in self.statuses[-1].detail
+
+        wait_until(matches, timeout_s, f"driver health {health.value} {contains!r} "
+                                       f"(last: {self.statuses[-1].detail if self.statuses else None})")
+        return self.statuses[-1].detail
+
+    def close(self) -> None:
+        self.commands.close()
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        self.node.close()
+        self._log.close()
+
+
+@pytest.fixture()
+def workdir() -> Iterator[Path]:
+    with tempfile.TemporaryDirectory(prefix="md-vcan-") as directory:
+        yield Path(directory)
+
+
+def start(workdir: Path, **sections: dict) -> tuple[DriverUnderTest, EmulatedRobot]:
+    driver = DriverUnderTest(workdir, **sections)
+    robot = EmulatedRobot({"interface": "socketcan", "channel": CHANNEL}, driver.config).__enter__()
+    return driver, robot
+
+
+def test_commanded_twist_gives_the_right_set_input_vel_on_both_node_ids(workdir: Path) -> None:
+    driver, robot = start(workdir)
+    try:
+        driver.wait_health(ComponentHealth.OK, "ready")
+        capture = Capture(workdir)
+        windows = []
+        for command in ((0.3, 0.5), (-0.2, -0.8), (0.0, 1.0)):
+            driver.commands.command = command
+            time.sleep(1.5)  # ramps take at most 0.3 s with the default limits
+            windows.append((command, time.time()))
+        driver.commands.command = None
+        frames = capture.stop()
+    finally:
+        robot.__exit__()
+        driver.close()
+    for node, side in ((0, 0), (1, 1)):
+        sent = set_input_vel(frames, node)
+        for (v, omega), end in windows:
+            steady = [value for stamp, value in sent if end - 0.5 <= stamp <= end - 0.05]
+            expected = expected_motor_turns_s(v, omega)[side]
+            assert len(steady) >= 10, f"node {node}: too few frames for {v, omega}"
+            assert steady == pytest.approx([expected] * len(steady), rel=1e-6), (node, v, omega)
+    left, right = expected_motor_turns_s(0.3, 0.5)
+    assert left > 0 > right  # the mirrored right motor turns backwards to drive forward
+    print(f"(0.3, 0.5) → node 0: {left:.6f}, node 1: {right:.6f} turns/s, as decoded from candump")
+
+
+def test_stopping_the_command_stream_sends_zero_within_the_timeout_plus_one_period(workdir: Path) -> None:
+    # no ramp, so each command's own value is on the bus at once and marks its arrival
+    driver, robot = start(workdir, limits={"max_linear_accel_m_s2": 1000.0})
+    publisher = driver.node.publisher(CONTROLLER_CMD_VEL)
+    try:
+        driver.wait_health(ComponentHealth.OK, "ready")
+        capture = Capture(workdir)
+        values = []
+        for k in range(60):  # 2 s at 30 Hz; each command's v is distinct, so its frame is known
+            v = 0.2 + 0.0005 * k
+            last_published = time.time()
+            publisher.publish(VelocityCommand(header=publisher.header(), v=v, omega=0.0))
+            values.append(v)
+            time.sleep(1 / 30)
+        time.sleep(1.0)
+        frames = capture.stop()
+    finally:
+        robot.__exit__()
+        driver.close()
+    sent = set_input_vel(frames, 0)
+    last_value = expected_motor_turns_s(values[-1], 0.0)[0]
+    reference = next(stamp for stamp, value in sent if value == pytest.approx(last_value, rel=1e-6))
+    zero = next(stamp for stamp, value in sent if stamp > reference and value == 0.0)
+    resent = [value for stamp, value in sent if reference <= stamp < zero]
+    timeout, period = driver.config.timing.command_timeout_s, 1.0 / driver.config.timing.command_rate_hz
+    print(f"last command's frame → first zero: {1e3 * (zero - reference):.1f} ms "
+          f"(bound {1e3 * (timeout + period):.0f} ms); from its publication: {1e3 * (zero - last_published):.1f} ms")
+    assert 0.9 * timeout < zero - reference <= timeout + period
+    assert len(resent) >= 8 and all(value == pytest.approx(last_value, rel=1e-6) for value in resent)
+    assert all(value == 0.0 for stamp, value in sent if stamp >= zero)
+
+
+def test_interface_down_is_reported_and_the_driver_resumes_when_it_is_up(workdir: Path) -> None:
+    driver, robot = start(workdir, can={"reopen_max_s": 0.5})
+    try:
+        driver.wait_health(ComponentHealth.OK, "ready")
+        driver.commands.command = (0.1, 0.0)
+        wait_until(robot.moving, WAIT_S, "the robot to move")
+        try:
+            subprocess.run(["ip", "link", "set", CHANNEL, "down"], check=True, timeout=60)
+            detail = driver.wait_health(ComponentHealth.ERROR, "CAN link down")
+            print(f"while {CHANNEL} is down: {detail}")
+            wait_until(lambda: not robot.moving(), WAIT_S, "the axes' watchdog to stop the robot")
+        finally:
+            subprocess.run(["ip", "link", "set", CHANNEL, "up"], check=True, timeout=60)
+        driver.wait_health(ComponentHealth.OK, "ready")
+        wait_until(robot.moving, WAIT_S, "the robot to move again")
+        assert driver.process.poll() is None
+        assert driver.statuses[-1].counters.get("can_link_faults", 0) >= 1
+    finally:
+        robot.__exit__()
+        driver.close()
+
+
+def test_fuzz_on_the_can_ids_and_the_command_key_crashes_nothing_and_sends_nothing_non_finite(
+        workdir: Path) -> None:
+    import zenoh
+
+    driver, robot = start(workdir)
+    rng = random.Random(20240607)
+    fuzz_frames: collections.Counter[tuple[int, bytes]] = collections.Counter()
+    try:
+        driver.wait_health(ComponentHealth.OK, "ready")
+        capture = Capture(workdir)
+        driver.commands.command = (0.1, 0.2)
+
+        def fuzz_bus() -> None:
+            with can.Bus(interface="socketcan", channel=CHANNEL) as bus:
+                for k in range(10_000):
+                    arbitration_id = ((rng.choice((0, 1)) << 5) | rng.randrange(32)) if k % 10 else rng.randrange(0x800)
+                    data = rng.randbytes(rng.randrange(9))
+                    while True:
+                        try:
+                            bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False),
+                                     timeout=1.0)
+                            break
+                        except can.CanOperationError:  # ENOBUFS: the socket's send buffer is full
+                            time.sleep(0.01)
+                    fuzz_frames[(arbitration_id, data)] += 1
+                    if k % 100 == 0:
+                        time.sleep(0.005)
+
+        bus_thread = threading.Thread(target=fuzz_bus)
+        bus_thread.start()
+        key = CONTROLLER_CMD_VEL.key(driver.robot)
+        encoding = zenoh.Encoding("application/msgpack;objservo/VelocityCommand")
+        encoder = msgspec.msgpack.Encoder()
+        for k in range(10_000):
+            if k % 5 == 0:  # valid messages with extreme, but finite, values: to be limited
+                payload = encoder.encode(VelocityCommand(header=Header(stamp_ns=k), v=rng.uniform(-1e15, 1e15),
+                                                         omega=rng.uniform(-1e15, 1e15)))
+            elif k % 5 == 1:  # NaN and infinities as msgpack floats
+                payload = encoder.encode({"type": "VelocityCommand", "header": {"stamp_ns": k},
+                                          "v": rng.choice((math.nan, math.inf, -math.inf)), "omega": 0.0})
+            else:
+                payload = rng.randbytes(rng.randrange(64))
+            driver.node.session.put(key, payload, encoding=encoding)
+            if k % 100 == 0:
+                time.sleep(0.005)
+        bus_thread.join(timeout=WAIT_S)
+        assert not bus_thread.is_alive()
+        driver.commands.command = None
+        wait_until(lambda: driver.statuses[-1].counters.get("rejected:controller/cmd_vel", 0) >= 7000,
+                   WAIT_S, "the rejected payloads to be counted")
+        time.sleep(1.0)
+        assert driver.process.poll() is None, "the driver died"
+        statuses_before = len(driver.statuses)
+        wait_until(lambda: len(driver.statuses) > statuses_before, WAIT_S, "a status after the fuzz")
+        frames = capture.stop()
+    finally:
+        robot.__exit__()
+        driver.close()
+    counters = driver.statuses[-1].counters
+    # What the driver sent is what the capture holds beyond the fuzz frames.
+    remaining = collections.Counter((f.arbitration_id, f.data) for f in frames)
+    remaining.subtract(fuzz_frames)
+    driver_frames = [Captured(0.0, i, d) for (i, d), n in remaining.items() if n > 0 for _ in range(n)]
+    velocities = [value for node in (0, 1) for _, value in set_input_vel(driver_frames, node)]
+    limit = driver.config.limits.max_motor_turns_s
+    print(f"fuzz: {sum(fuzz_frames.values())} frames, 10000 payloads; driver counters: "
+          f"rejected {counters.get('rejected:controller/cmd_vel', 0)}, commands {counters.get('commands', 0)}, "
+          f"can_rx_malformed {counters.get('can_rx_malformed', 0)}, can_rx_unknown {counters.get('can_rx_unknown', 0)}; "
+          f"{len(velocities)} Set_Input_Vel from the driver, max |v| {max(map(abs, velocities), default=0):.3f}")
+    assert len(velocities) > 100
+    assert all(math.isfinite(value) and abs(value) <= limit * (1 + 1e-6) for value in velocities)
+    assert counters.get("can_rx_malformed", 0) + counters.get("can_rx_unknown", 0) > 1000
+
+
+def test_emulated_axes_bring_up_rate_odometry_and_watchdog_after_sigkill(workdir: Path) -> None:
+    driver, robot = start(workdir)
+    try:
+        driver.wait_health(ComponentHealth.OK, "ready")
+        assert robot.states() == ((8, 0), (8, 0))
+        count, since = robot.velocity_commands(), time.monotonic()
+        time.sleep(2.0)
+        rate_hz = (robot.velocity_commands() - count) / (time.monotonic() - since) / 2
+        print(f"Set_Input_Vel per axis with no command: {rate_hz:.1f} Hz "
+              f"(configured {driver.config.timing.command_rate_hz:g})")
+        assert rate_hz == pytest.approx(driver.config.timing.command_rate_hz, rel=0.15)
+
+        for command, seconds in (((0.25, 0.0), 3.95), ((0.0, math.pi / 4), 1.92)):
+            driver.commands.command = command
+            time.sleep(seconds)
+            driver.commands.command = None
+            wait_until(lambda: not robot.moving(), WAIT_S, "the robot to stop")
+            count = len(driver.odometry)
+            wait_until(lambda: len(driver.odometry) > count + 5, WAIT_S, "odometry of the stopped robot")
+            truth = robot.pose()
+            odometry = driver.odometry[-1]
+            error_m = math.hypot(odometry.x - truth.x, odometry.y - truth.y)
+            error_deg = math.degrees(abs(math.remainder(odometry.yaw - truth.yaw, 2 * math.pi)))
+            print(f"after {command}: truth ({truth.x:.4f}, {truth.y:.4f}, {math.degrees(truth.yaw):.2f}°), "
+                  f"odometry off by {error_m * 1e6:.2f} µm, {error_deg * 3600:.3f}″")
+            assert error_m < 1e-3 and error_deg < 0.1
+
+        driver.commands.command = (0.2, 0.0)
+        wait_until(robot.moving, WAIT_S, "the robot to move")
+        driver.process.send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        driver.process.wait(timeout=60)
+        wait_until(lambda: robot.states()[0][1] & 0x800000 and robot.states()[1][1] & 0x800000, WAIT_S,
+                   "both emulated axes' watchdog")
+        watchdog_s = time.monotonic() - killed
+        wait_until(lambda: not robot.moving(), WAIT_S, "the robot to stop")
+        print(f"SIGKILL → both axes WATCHDOG_TIMER_EXPIRED after {watchdog_s:.2f} s (watchdog 0.5 s), robot stopped")
+        assert robot.states()[0][0] == robot.states()[1][0] == 1  # idle
+    finally:
+        robot.__exit__()
+        driver.close()
+
+
+def test_can_check_lists_the_axes_and_spins_one_wheel(workdir: Path) -> None:
+    from components.motor_driver.config import DriverConfig
+
+    with EmulatedRobot({"interface": "socketcan", "channel": CHANNEL}, DriverConfig()) as robot:
+        result = subprocess.run([OBJSERVO, "can-check", "--interface", "socketcan", "--channel", CHANNEL,
+                                 "--node-ids", "0,1", "--listen", "1.0", "--spin", "0", "--turns-per-s", "0.5",
+                                 "--seconds", "1.0", "--json"], capture_output=True, text=True, timeout=WAIT_S)
+        with robot.lock:
+            left, right = robot.robot.left.position_turns, robot.robot.right.position_turns
+    assert result.returncode == 0, result.stdout + result.stderr
+    report = json.loads(result.stdout)
+    assert report["missing"] == [] and [a["state"] for a in report["axes"]] == ["IDLE", "IDLE"]
+    assert report["spin"]["stage"] == "done"
+    assert left == pytest.approx(0.5, abs=0.05) and right == 0.0
+    print(f"can-check: {report['axes']}; spin: {report['spin']}")
+
+
+def test_bench_driver_on_vcan0(capsys: pytest.CaptureFixture[str]) -> None:
+    from components.cli import main
+
+    assert main(["bench", "driver", "--interface", "socketcan", "--channel", CHANNEL, "--commands", "60",
+                 "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    with capsys.disabled():
+        print(f"\nbench driver on vcan0: {json.dumps(report)}")
+    assert "vcan0" in report["where"]
+    for mode in report["modes"]:
+        assert mode["published"] == 60 and mode["matched"] >= 55
