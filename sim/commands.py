@@ -37,6 +37,9 @@ def _configure_sim_world(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--snapshot-goal", type=Path, default=None, metavar="DIR",
                         help="only render the goal pose into DIR (color.png, depth_mm.png, object_mask.png, "
                              "calibration.yaml, snapshot.json) for teaching, and exit")
+    parser.add_argument("--snapshot-back", type=float, default=0.0, metavar="METRES",
+                        help="with --snapshot-goal: render from this far straight behind the goal pose "
+                             "(the second view of two-view teaching)")
     parser.add_argument("--snapshot-exposure-ev", type=float, default=None,
                         help="exposure of the snapshot (default: the scenario's)")
     parser.add_argument("--log-level", default="INFO")
@@ -44,6 +47,7 @@ def _configure_sim_world(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_sim_world(args: argparse.Namespace) -> int:
+    import math
     import sys
 
     import cv2
@@ -62,7 +66,10 @@ def _run_sim_world(args: argparse.Namespace) -> int:
         scenario = load_scenario(args.scenario)
         if args.snapshot_goal is not None:
             simulation = Simulation(scenario)
-            frame = write_goal_snapshot(simulation, args.snapshot_goal, exposure_ev=args.snapshot_exposure_ev)
+            if args.snapshot_back < 0 or not math.isfinite(args.snapshot_back):
+                raise ValueError(f"--snapshot-back must be a finite distance ≥ 0, got {args.snapshot_back}")
+            frame = write_goal_snapshot(simulation, args.snapshot_goal, exposure_ev=args.snapshot_exposure_ev,
+                                        back_m=args.snapshot_back)
             print(f"goal snapshot of {scenario.name} in {args.snapshot_goal}: "
                   f"{int((frame.object_mask > 0).sum())} object pixels")
             return 0

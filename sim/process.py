@@ -127,12 +127,14 @@ class SimulatorProcess:
         frame = self.simulation.render(state)
         stamp = self.epoch_ns + state.time_ns
         image = frame.image
+        wall_ns = self.node.now_ns()
         self._image_pub.publish(Image(
             header=self._image_pub.header(stamp_ns=stamp, source_stamp_ns=stamp, frame_id="camera"),
             width=image.shape[1], height=image.shape[0], encoding=self._encoding, data=image.tobytes(),
             exposure_ev=float(self.scenario.camera.exposure_ev)))
         self._truth_pub.publish(truth_message(
-            frame.truth, self._truth_pub.header(stamp_ns=stamp, source_stamp_ns=stamp, frame_id="world")))
+            frame.truth, self._truth_pub.header(stamp_ns=stamp, source_stamp_ns=stamp, frame_id="world"),
+            wall_stamp_ns=wall_ns))
 
     def _publish_counters(self) -> None:
         """Mirror the emulator's counters and the clock slip into the node's counters (as increments)."""

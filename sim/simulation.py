@@ -70,9 +70,14 @@ class Simulation:
                              object_visible=not state.object_hidden and result.object_pixels > 0)
         return Frame(state, image, result.depth, result.object_mask, truth)
 
-    def snapshot_goal(self, *, exposure_ev: float | None = None) -> Frame:
-        """The frame at the goal pose with the object where it starts: the teach image, with depth and mask."""
+    def snapshot_goal(self, *, exposure_ev: float | None = None, back_m: float = 0.0) -> Frame:
+        """The frame at the goal pose with the object where it starts: the teach image, with depth and mask.
+
+        back_m > 0: the robot backed straight away from the goal by that distance (the second view of
+        two-view teaching, components/teach/two_view.py); its frame index differs, so its noise does too.
+        """
         physics = self.physics
-        state = FrameState(SNAPSHOT_FRAME_INDEX, 0, physics.goal_robot_pose(0.0), 0.0, 0.0,
-                           physics.object_pose(0.0), False)
+        robot = physics.goal_robot_pose(0.0).compose(Pose2D(-back_m, 0.0, 0.0))
+        index = SNAPSHOT_FRAME_INDEX + (1 if back_m else 0)
+        state = FrameState(index, 0, robot, 0.0, 0.0, physics.object_pose(0.0), False)
         return self.render(state, depth=True, object_mask=True, exposure_ev=exposure_ev)

@@ -71,9 +71,11 @@ def _write_png(path: Path, image: np.ndarray) -> None:
         raise SnapshotError(f"cannot write {path}")
 
 
-def write_goal_snapshot(simulation: Simulation, directory: Path, *, exposure_ev: float | None = None) -> Frame:
-    """Render the goal pose (object at its initial pose) and write the teaching files into directory."""
-    frame = simulation.snapshot_goal(exposure_ev=exposure_ev)
+def write_goal_snapshot(simulation: Simulation, directory: Path, *, exposure_ev: float | None = None,
+                        back_m: float = 0.0) -> Frame:
+    """Render the goal pose (object at its initial pose), or back_m behind it, and write the teaching
+    files into directory."""
+    frame = simulation.snapshot_goal(exposure_ev=exposure_ev, back_m=back_m)
     assert frame.depth_m is not None and frame.object_mask is not None  # snapshot_goal asks for both
     try:
         directory.mkdir(parents=True, exist_ok=True)
@@ -96,7 +98,8 @@ def write_goal_snapshot(simulation: Simulation, directory: Path, *, exposure_ev:
         "camera_height_m": simulation.physics.camera_height_m,
         "goal_camera_in_object": {"x": goal_in_object.x, "y": goal_in_object.y,
                                   "yaw_deg": math.degrees(goal_in_object.yaw)},
-        "goal_camera_world": truth.camera._asdict(),
+        "backed_away_m": back_m,
+        "camera_world": truth.camera._asdict(),
         "robot_world": truth.robot._asdict(),
         "object_world": truth.object._asdict(),
         "object_pixels": int(np.count_nonzero(frame.object_mask)),

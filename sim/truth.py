@@ -9,24 +9,9 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+from components.controller.chained import ChainedState, chained_state_from_pose
 from interfaces.frames import Pose2D, RelativePose, relative_camera_pose
 from interfaces.messages import GroundTruth, Header, Pose2DMsg
-
-
-class ChainedTruth(NamedTuple):
-    z0: float
-    z1: float
-    z2: float
-
-
-def chained_state_from_relative_pose(pose: RelativePose) -> ChainedTruth:
-    """(z0, z1, z2) = (−θ, t_y, −t_x): the self-consistent chained form of DESIGN.md §2 (paper errata).
-
-    The controller owns the official conversion (components/controller/chained.py,
-    `chained_state_from_pose`); this is the same formula, kept here so that the
-    simulator's truth does not depend on the controller package.
-    """
-    return ChainedTruth(-pose.theta, pose.t_y, -pose.t_x)
 
 
 class Truth(NamedTuple):
@@ -35,7 +20,7 @@ class Truth(NamedTuple):
     object: Pose2D
     goal_camera: Pose2D
     relative: RelativePose
-    chained: ChainedTruth
+    chained: ChainedState
     object_visible: bool
 
 
@@ -45,16 +30,18 @@ def ground_truth(robot: Pose2D, camera_in_body: Pose2D, object_pose: Pose2D, goa
     goal_camera = object_pose.compose(goal_camera_in_object)
     relative = relative_camera_pose(camera, goal_camera)
     return Truth(robot, camera, object_pose, goal_camera, relative,
-                 chained_state_from_relative_pose(relative), object_visible)
+                 chained_state_from_pose(relative), object_visible)
 
 
 def _pose_msg(pose: Pose2D) -> Pose2DMsg:
     return Pose2DMsg(x=float(pose.x), y=float(pose.y), yaw=float(pose.yaw))
 
 
-def truth_message(truth: Truth, header: Header) -> GroundTruth:
+def truth_message(truth: Truth, header: Header, wall_stamp_ns: int = 0) -> GroundTruth:
+    """`wall_stamp_ns`: the wall clock when the frame was published, for latency (the header is sim time)."""
     return GroundTruth(
         header=header,
+        wall_stamp_ns=wall_stamp_ns,
         robot=_pose_msg(truth.robot),
         camera=_pose_msg(truth.camera),
         object=_pose_msg(truth.object),

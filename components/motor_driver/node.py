@@ -27,11 +27,17 @@ from collections.abc import Callable
 
 from components.motor_driver.can_link import BusFactory, CanLink
 from components.motor_driver.config import ConfigError, DriverConfig, load_config
-from components.motor_driver.core import AxisSnapshot, DriverCore, combine_health
+from components.motor_driver.core import AxisSnapshot, DriverCore, SentCommand, combine_health
 from components.node import Node, configure_logging
 from interfaces import wire
-from interfaces.keys import CONTROLLER_CMD_VEL, DRIVER_ODOMETRY, DRIVER_WHEEL_STATE, SAFETY_ESTOP
-from interfaces.messages import AxisReport, EmergencyStop, Odometry, VelocityCommand, WheelState
+from interfaces.keys import (
+    CONTROLLER_CMD_VEL,
+    DRIVER_ODOMETRY,
+    DRIVER_WHEEL_COMMAND,
+    DRIVER_WHEEL_STATE,
+    SAFETY_ESTOP,
+)
+from interfaces.messages import AxisReport, EmergencyStop, Odometry, VelocityCommand, WheelCommand, WheelState
 from interfaces.session import ZenohSettings
 
 COMPONENT = "motor_driver"
@@ -62,6 +68,7 @@ class MotorDriverProcess:
         try:
             self._wheel_state = self.node.publisher(DRIVER_WHEEL_STATE)
             self._odometry = self.node.publisher(DRIVER_ODOMETRY)
+            self._wheel_command = self.node.publisher(DRIVER_WHEEL_COMMAND)
             self.node.subscribe(CONTROLLER_CMD_VEL, self._on_velocity_command)
             self.node.subscribe(SAFETY_ESTOP, self._on_estop)
         except Exception:
@@ -69,6 +76,8 @@ class MotorDriverProcess:
             raise
         self._receiver = threading.Thread(target=self._receive_loop, name=f"{COMPONENT}-can-rx", daemon=True)
         self._published_steps = -1
+        self._announced_source_ns = 0
+        self._announce_lock = threading.Lock()
 
     # --- Zenoh callbacks --------------------------------------------------------------
 
@@ -79,6 +88,10 @@ class MotorDriverProcess:
                                                    message.header.source_stamp_ns)
             if frames:
                 self.link.send_frames(frames)
+            sent_ns = self.node.now_ns()
+            sent = self.core.last_sent
+        if frames:
+            self._announce(sent, sent_ns)
 
     def _on_estop(self, message: EmergencyStop) -> None:
         now = self._clock()
@@ -142,9 +155,28 @@ class MotorDriverProcess:
             self.core.set_link(link.up, now)
             frames = self.core.tick(now)
             self.link.send_frames(frames)
+            sent_ns = self.node.now_ns()
+            sent = self.core.last_sent
             health, detail = combine_health(self.core.status(now), link.detail, link.recent_bus_errors)
+        self._announce(sent, sent_ns)
         self._sync_counters()
         self.node.set_health(health, detail)
+
+    def _announce(self, sent: SentCommand | None, sent_ns: int) -> None:
+        """WheelCommand for the first Set_Input_Vel pair derived from each camera frame, stamped when
+        it went to the bus: the end of the camera-to-wheel latency chain (header.source_stamp_ns)."""
+        with self._announce_lock:  # both the command callback and the tick announce
+            if sent is None or not sent.fresh or sent.source_stamp_ns == self._announced_source_ns:
+                return
+            self._announced_source_ns = sent.source_stamp_ns
+        wheels = self.core.mapping.wheel_rad(sent.motor_turns_s)
+        try:
+            self._wheel_command.publish(WheelCommand(
+                header=self._wheel_command.header(stamp_ns=sent_ns, source_stamp_ns=sent.source_stamp_ns),
+                left_rad_s=wheels.left, right_rad_s=wheels.right))
+        except wire.EncodeError as error:  # unreachable by design: the core bounds what it sends
+            self.node.count("publish_refused")
+            self.log.error("not published: %s", error)
 
     def _publish(self, now: float) -> None:
         with self._lock:
