@@ -213,6 +213,7 @@ class ControllerMode(enum.StrEnum):
     APPROACHING = "approaching"
     IN_GAMMA = "in_gamma"
     FINAL_ROTATION = "final_rotation"
+    BACKING_OFF = "backing_off"  # reversing for room, the object kept in view
     PARKED = "parked"
     LOST = "lost"
     STALE = "stale"

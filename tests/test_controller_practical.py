@@ -219,3 +219,48 @@ def test_mode_is_published_with_the_interfaces_enum() -> None:
     assert controller.phase is PracticalPhase.ON_LINE
     assert controller.mode is ControllerMode.IN_GAMMA  # the singularity line is part of Γ
     assert isinstance(controller.step(RelativePose(0.0, 2.0, 0.0), RATE_30HZ), Command)
+
+
+# --- deviation 7: keeping the object in view ---------------------------------------------------
+
+
+def _drive_to_goal(start_in_goal: Pose2D, params: PracticalParameters, seconds: float = 90.0):
+    """Ideal feedback at 30 Hz; returns (worst bearing of a point 1.5 m ahead of the goal [deg], final pose,
+    phases seen)."""
+    controller = PracticalController(params)
+    goal, target, pose, dt = Pose2D(0.0, 0.0, 0.0), (1.5, 0.0), start_in_goal, 1.0 / 30.0
+    worst, phases = 0.0, []
+    for _ in range(int(seconds / dt)):
+        command = controller.step(relative_camera_pose(pose, goal), dt)
+        bearing = math.atan2(target[1] - pose.y, target[0] - pose.x) - pose.yaw
+        worst = max(worst, abs(math.degrees(math.remainder(bearing, 2 * math.pi))))
+        if not phases or phases[-1] is not controller.phase:
+            phases.append(controller.phase)
+        pose = integrate_unicycle(pose, command, dt)
+    return worst, relative_camera_pose(pose, goal), phases
+
+
+def test_a_sideways_push_near_the_goal_backs_off_and_keeps_the_object_in_view() -> None:
+    # The bed pushed 0.3 m and turned 10° while the robot was nearly parked: 0.54 m to the side, 0.1 m behind.
+    start = Pose2D(-0.1, -0.54, math.radians(-12.0))
+    worst_without, final_without, _ = _drive_to_goal(start, PracticalParameters(backoff=False))
+    worst, final, phases = _drive_to_goal(start, PracticalParameters())
+    assert worst_without > 90.0  # the paper's law alone turns the camera away from the object
+    assert worst < 40.0 and PracticalPhase.BACKING_OFF in phases  # the bed stays (partly) in the ±31° view
+    assert phases[-1] is PracticalPhase.PARKED
+    assert math.hypot(final.t_x, final.t_y) < 5e-3 and abs(math.degrees(final.theta)) < 0.3
+
+
+def test_backing_off_leaves_an_approach_with_room_alone() -> None:
+    worst, final, phases = _drive_to_goal(Pose2D(-2.4, -0.25, math.radians(-8.0)), PracticalParameters())
+    assert PracticalPhase.BACKING_OFF not in phases and phases[-1] is PracticalPhase.PARKED
+    assert worst < 25.0
+
+
+def test_robot_seen_from_goal_is_the_inverse_of_the_relative_pose() -> None:
+    from components.controller.practical import robot_seen_from_goal
+
+    goal = Pose2D(1.0, 2.0, 0.3)
+    robot = goal.compose(Pose2D(-0.7, 0.2, 0.1))  # 0.7 m behind, 0.2 m to the goal's left
+    behind, sideways = robot_seen_from_goal(relative_camera_pose(robot, goal))
+    assert behind == pytest.approx(0.7) and sideways == pytest.approx(0.2)

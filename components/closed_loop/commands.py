@@ -19,7 +19,9 @@ def _configure_sim(parser: argparse.ArgumentParser) -> None:
                              "namespace (auto: vcan0 if usable, else the namespace)")
     parser.add_argument("--teach", choices=("depth", "two-view"), default="depth",
                         help="teach from the simulator's depth image, or from two views with a baseline")
-    parser.add_argument("--baseline", type=float, default=0.3, help="two-view teaching: metres driven back")
+    parser.add_argument("--baseline", type=float, default=0.6,
+                        help="two-view teaching: metres driven straight back from the goal (default 0.6; 0.3 m leaves "
+                             "the far features too uncertain to keep)")
     parser.add_argument("--prepare-only", action="store_true",
                         help="teach and write the configs, print the launch command, do not run")
 
@@ -68,8 +70,33 @@ def _run_score(args: argparse.Namespace) -> int:
     return run_scorer(options, settings_from_arguments(args))
 
 
+def _configure_bench(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument("--scenario", default="start_far", help="scenario to run (default start_far: a long approach)")
+    parser.add_argument("--seconds", type=float, default=20.0, help="measured window [s] (default 20)")
+    parser.add_argument("--warmup", type=float, default=3.0, help="seconds after the first valid pose before measuring")
+    parser.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one)")
+    parser.add_argument("--verbose", action="store_true", help="print the components' logs")
+
+
+def _run_bench(args: argparse.Namespace) -> int:
+    from components.closed_loop.bench import BenchOptions, run_bench
+    from components.closed_loop.run import SimRunError
+
+    if not (args.seconds > 0 and args.warmup >= 0):
+        raise SystemExit("--seconds must be positive and --warmup not negative")
+    options = BenchOptions(scenario=args.scenario, seconds=args.seconds, warmup_s=args.warmup, out=args.out,
+                           as_json=args.json, verbose=args.verbose)
+    try:
+        return run_bench(options, [sys.argv[0], *sys.argv[1:]])
+    except SimRunError as error:
+        raise SystemExit(f"objservo bench pipeline: {error}") from None
+
+
 def register(registry) -> None:  # noqa: ANN001 - components.cli.CommandRegistry
     registry.add("sim", "run the simulated robot parking at the object, end to end, every component its own "
                  "process; writes DIR/summary.json and DIR/trajectory.png", _configure_sim, _run_sim)
     registry.add("sim-score", "score a simulated run from ground truth (the process that ends `objservo sim`)",
                  _configure_score, _run_score)
+    registry.add_bench("pipeline", "the running system: per-stage and end-to-end latency (camera frame → CAN), "
+                       "CPU per component, frames dropped", _configure_bench, _run_bench)

@@ -54,7 +54,7 @@ class SimRunOptions:
     speed: float = 1.0
     transport: str = "auto"  # auto | socketcan | udp_multicast
     teach: str = "depth"  # depth | two-view
-    two_view_baseline_m: float = 0.3
+    two_view_baseline_m: float = 0.6
     hold_s: float = 3.0
     prepare_only: bool = False
 
@@ -158,13 +158,19 @@ def scenario_timing(scenario_name: str) -> tuple[float, float]:
     return float(scenario.scenario.duration_s), max(events)
 
 
-def run_simulation(options: SimRunOptions, argv: list[str]) -> int:
-    transport = choose_transport(options.transport)
-    if transport == "udp_multicast-netns":
-        return reexec_in_namespace(argv)
-    can_interface, can_channel = (("socketcan", "vcan0") if transport == "socketcan"
+@dataclass(frozen=True)
+class PreparedRun:
+    """A run folder ready to launch: the model taught, the configs written, the launch variables."""
+
+    variables: dict[str, str]
+    transport_label: str
+
+
+def prepare_run(options: SimRunOptions, can_transport: str) -> PreparedRun:
+    """Teach, write DIR/config/*.toml and DIR/run.json; `can_transport` from choose_transport()."""
+    can_interface, can_channel = (("socketcan", "vcan0") if can_transport == "socketcan"
                                   else ("udp_multicast", UDP_MULTICAST_GROUP))
-    label = "socketcan:vcan0" if transport == "socketcan" else "udp_multicast:netns-lo"
+    label = "socketcan:vcan0" if can_transport == "socketcan" else "udp_multicast:netns-lo"
     print(f"objservo sim: CAN transport {label}", flush=True)
     options.out.mkdir(parents=True, exist_ok=True)
     config_dir = options.out / "config"
@@ -176,9 +182,17 @@ def run_simulation(options: SimRunOptions, argv: list[str]) -> int:
                  "speed": str(options.speed), "can_interface": can_interface, "can_channel": can_channel,
                  "duration": str(duration), "not_before": str(not_before), "transport": label}
     (options.out / "run.json").write_text(json.dumps({"variables": variables, "hold_s": options.hold_s}, indent=2))
-    spec = load_launch(SIM_LAUNCH, variables)
+    return PreparedRun(variables, label)
+
+
+def run_simulation(options: SimRunOptions, argv: list[str]) -> int:
+    transport = choose_transport(options.transport)
+    if transport == "udp_multicast-netns":
+        return reexec_in_namespace(argv)
+    prepared = prepare_run(options, transport)
+    spec = load_launch(SIM_LAUNCH, prepared.variables)
     if options.prepare_only:
         print(f"prepared {options.out}; run: objservo launch {SIM_LAUNCH} "
-              + " ".join(f"--set {k}={v}" for k, v in variables.items()) + " --until scorer")
+              + " ".join(f"--set {k}={v}" for k, v in prepared.variables.items()) + " --until scorer")
         return 0
     return Supervisor(spec, until="scorer").run()

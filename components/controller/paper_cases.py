@@ -133,8 +133,10 @@ def make_controller(name: str, case: PaperCase, noise: PoseNoise | None) -> Cont
         sigma_xy, sigma_theta = (noise.sigma_xy, noise.sigma_theta) if noise else (0.0, 0.0)
         v_max = min(1.0, case.limits.v_max)
         omega_max = min(1.0, case.limits.omega_max)
+        # The paper's study has ideal feedback and no camera: no field of view to keep (deviation 7).
         return PracticalController(
-            PracticalParameters(v_max=v_max, omega_max=omega_max, noise_xy=sigma_xy, noise_theta=sigma_theta)
+            PracticalParameters(v_max=v_max, omega_max=omega_max, noise_xy=sigma_xy, noise_theta=sigma_theta,
+                                backoff=False)
         )
     if name == "park_kuipers":
         return NavDockingController(

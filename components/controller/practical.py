@@ -46,6 +46,23 @@ the paper in these ways, each for the reason given:
    alpha_max·dt (base.limit_acceleration).  The paper has velocity bounds only in
    its cases 3–4 and does not say how it applies them.
 
+7. Keeping the object in view: backing off.  Algorithm 1 knows nothing of the
+   camera's field of view; from a pose with a large sideways error and little
+   room before the goal (the object pushed sideways when the robot is nearly
+   parked) its path turns the camera away from the object — 136° in the
+   worst case of the "bed pushed" scenario — and the object is lost.  (The
+   thresholds 1.0 / 0.4 / 0.1 m leave the shipped starts, up to 0.75 to the
+   side per metre behind, to the law alone.)  When the
+   robot, seen from the goal, is farther to the side than
+   `backoff_enter_ratio`·(its distance behind the goal) + `backoff_margin`, it
+   first reverses at `backoff_speed`, turning its heading onto the goal's
+   (ω = −`backoff_turn_gain`·θ; the goal's optical axis goes through the
+   object, so the object stays in view), until the ratio is
+   `backoff_exit_ratio`, then the law resumes from a pose like the shipped starts.  After `backoff_max` metres
+   it gives up backing until the next park (room behind a robot is not
+   unlimited).  `backoff=False` turns this off; the paper-cases study, which
+   has no camera, runs without it.
+
 `PracticalParameters(strict=True)` gives the strict paper mode instead: Algorithm 1
 evaluated on each raw sample, exactly as printed, with the velocity limits only.
 """
@@ -58,7 +75,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import NamedTuple
 
-from interfaces.frames import RelativePose, wrap_angle
+from interfaces.frames import Pose2D, RelativePose, wrap_angle
 
 from .adapters import strict_paper_controller
 from .base import (
@@ -86,6 +103,7 @@ class PracticalPhase(enum.Enum):
     IN_GAMMA = "in_gamma"  # in Γ: u0 = −κ0 z0, Riccati u1
     ON_LINE = "on_line"  # on the singularity line S_s,c (part of Γ): straight, finite time
     FINAL_ROTATION = "final_rotation"  # at the goal position: rotate on the spot, finite time
+    BACKING_OFF = "backing_off"  # reversing straight for room, the object kept in view (deviation 7)
     PARKED = "parked"
 
 
@@ -95,6 +113,7 @@ _PUBLISHED_MODE = {
     PracticalPhase.IN_GAMMA: ControllerMode.IN_GAMMA,
     PracticalPhase.ON_LINE: ControllerMode.IN_GAMMA,
     PracticalPhase.FINAL_ROTATION: ControllerMode.FINAL_ROTATION,
+    PracticalPhase.BACKING_OFF: ControllerMode.BACKING_OFF,
     PracticalPhase.PARKED: ControllerMode.PARKED,
 }
 
@@ -131,6 +150,13 @@ class PracticalParameters:
     min_gate_xy: float = 0.02
     min_gate_theta: float = math.radians(1.0)
     braking_fraction: float = 0.5
+    backoff: bool = True
+    backoff_enter_ratio: float = 1.0
+    backoff_exit_ratio: float = 0.4
+    backoff_margin: float = 0.1
+    backoff_speed: float = 0.2
+    backoff_max: float = 2.0
+    backoff_turn_gain: float = 0.5
 
     def __post_init__(self) -> None:
         positive = (self.v_max, self.omega_max, self.accel_max, self.alpha_max, self.zero_sigmas, self.min_zero_xy,
@@ -140,6 +166,10 @@ class PracticalParameters:
             raise ValueError(f"limits, thresholds and factors must be positive: {self}")
         if not (0.0 < self.filter_gain <= 1.0):
             raise ValueError(f"filter_gain must be in (0, 1], got {self.filter_gain}")
+        if not (0.0 < self.backoff_exit_ratio < self.backoff_enter_ratio and self.backoff_margin >= 0.0
+                and self.backoff_speed > 0.0 and self.backoff_max > 0.0):
+            raise ValueError("backing off needs 0 < backoff_exit_ratio < backoff_enter_ratio, backoff_margin ≥ 0, "
+                             "backoff_speed > 0 and backoff_max > 0")
         if self.noise_xy < 0 or self.noise_theta < 0:
             raise ValueError("noise levels must be ≥ 0")
         if not (self.restart_factor >= 1.0 and 0.0 < self.braking_fraction <= 1.0 and self.gamma_exit_factor >= 1.0):
@@ -171,6 +201,13 @@ class PracticalParameters:
         return VelocityLimits(self.v_max, self.omega_max)
 
 
+def robot_seen_from_goal(pose: RelativePose) -> tuple[float, float]:
+    """(distance behind the goal along its optical axis, distance to its side) [m] of the current
+    camera, in the goal camera's frame (behind > 0: the object is farther ahead than the goal)."""
+    current_in_goal = Pose2D(pose.t_x, -pose.t_y, -pose.theta).inverse()
+    return -current_in_goal.x, current_in_goal.y
+
+
 def finite_time_rate(z: float, dt: float, rate_cap: float = math.inf) -> float:
     """The rate that brings z to where ż = −z^(1/3) would have it after dt, |rate| ≤ rate_cap.
 
@@ -199,6 +236,8 @@ class PracticalController:
     # --- state -------------------------------------------------------------------------
 
     def reset(self) -> None:
+        self._backed_off_m = 0.0
+        self._backoff_spent = False
         self._estimate: RelativePose | None = None
         self._previous = STOP
         self._phase = PracticalPhase.IDLE
@@ -232,7 +271,9 @@ class PracticalController:
             self.detail = self._strict.detail
             return command
         self._estimate = self._filtered(pose, dt)
-        desired = self._desired_command(chained_state_from_pose(self._estimate), dt)
+        desired = self._backing_off(self._estimate, dt)
+        if desired is None:
+            desired = self._desired_command(chained_state_from_pose(self._estimate), dt)
         command = limit_velocity(desired, self.params.limits)
         command = limit_acceleration(command, self._previous, dt, self.params.accel_max, self.params.alpha_max)
         self._previous = command
@@ -280,6 +321,35 @@ class PracticalController:
             return self._enter(PracticalPhase.ON_LINE, Command(u1, 0.0))
 
         return self._paper_law(state)
+
+    def _backing_off(self, pose: RelativePose, dt: float) -> Command | None:
+        """Deviation 7: reverse straight while the robot is too far to the side for the room it has."""
+        p = self.params
+        if not p.backoff:
+            return None
+        behind, sideways = robot_seen_from_goal(pose)
+        room = max(behind, 0.0)
+        if self._phase is PracticalPhase.BACKING_OFF:
+            self._backed_off_m += abs(self._previous.v) * dt
+            if abs(sideways) <= p.backoff_exit_ratio * room:
+                return None
+            if self._backed_off_m >= p.backoff_max:
+                self._backoff_spent = True  # no more until parked: the law does what it can from here
+                return None
+            return self._backing_command(pose)
+        if self._phase is PracticalPhase.PARKED:
+            self._backoff_spent = False
+            return None
+        if not self._backoff_spent and abs(sideways) > p.backoff_enter_ratio * room + p.backoff_margin:
+            self._backed_off_m = 0.0
+            return self._enter(PracticalPhase.BACKING_OFF, self._backing_command(pose))
+        return None
+
+    def _backing_command(self, pose: RelativePose) -> Command:
+        """Reverse, turning the heading onto the goal's (θ → 0): its optical axis goes through the
+        object, so the object stays in view, and the reversing moves away from the goal's side less."""
+        p = self.params
+        return Command(-p.backoff_speed, -p.backoff_turn_gain * wrap_angle(pose.theta))
 
     def _paper_law(self, state: ChainedState) -> Command:
         """Algorithm 1's Γ / outside-Γ branches with noise-aware zeros and Γ hysteresis."""

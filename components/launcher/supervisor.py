@@ -175,6 +175,10 @@ class Supervisor:
             child.exit_codes.append(child.process.returncode)
             child.process = None
 
+    def pids(self) -> dict[str, int]:
+        """The process id of every child running now, by name (for measuring them, e.g. CPU use)."""
+        return {name: child.process.pid for name, child in self._children.items() if child.process is not None}
+
     def exit_codes(self) -> dict[str, list[int]]:
         return {name: list(child.exit_codes) for name, child in self._children.items()}
 

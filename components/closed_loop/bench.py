@@ -1,0 +1,280 @@
+"""`objservo bench pipeline`: per-stage and end-to-end latency of the running system, CPU per component.
+
+The whole simulated system runs as in `objservo sim` (every component its own
+process, the same launch file, the same CAN transport choice), without the
+scorer; a probe subscribes to every stage's topic and traces each camera frame
+through it by its stamp (header.source_stamp_ns):
+
+    frame published (GroundTruth.wall_stamp_ns, the simulator's wall clock)
+      → camera/image arrives at the probe
+      → matcher/correspondences arrives
+      → estimator/pose arrives
+      → controller/cmd_vel arrives
+      → its Set_Input_Vel pair on the bus (WheelCommand.header.stamp_ns, the driver's wall clock)
+
+A stage's latency is the difference between consecutive points for the same
+frame; each arrival includes the one Zenoh hop to the probe (≈ 0.3 ms here),
+which cancels between stages but for the last.  End to end is frame
+publication → CAN send, the figure `objservo sim` reports as latency_ms.
+CPU is each process's user + system time over the window, in % of one core.
+Frames dropped: frames rendered in the window that never reached a stage.
+
+`PipelineTrace` is the pure part (fed messages, returns the figures).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+STAGES = ("camera", "matcher", "estimator", "controller", "motor_driver")
+# Each stage's point in a frame's trace; the first point is the frame's publication.
+POINTS = ("published", "image", "correspondences", "pose", "command", "can_send")
+PIPELINE_PROCESSES = ("sim", "camera", "matcher", "estimator", "controller", "motor_driver")
+
+
+def percentile_ms(samples_ns: list[int], q: float) -> float | None:
+    return None if not samples_ns else float(np.percentile(np.asarray(samples_ns, dtype=float), q)) * 1e-6
+
+
+@dataclass
+class PipelineTrace:
+    """Times [ns, wall clock] at which each frame reached each point, keyed by the frame's stamp.
+
+    Only frames published while `recording` is set are traced; later points of
+    a traced frame are taken whenever they come (the first one for each point).
+    """
+
+    recording: bool = False
+    points: dict[int, dict[str, int]] = field(default_factory=dict)
+    valid_poses: set[int] = field(default_factory=set)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def frame_published(self, frame_stamp_ns: int, wall_ns: int) -> None:
+        if not self.recording or wall_ns <= 0:
+            return
+        with self._lock:
+            self.points.setdefault(frame_stamp_ns, {"published": wall_ns})
+
+    def reached(self, point: str, frame_stamp_ns: int, wall_ns: int, *, valid: bool = True) -> None:
+        if point not in POINTS[1:]:
+            raise ValueError(f"unknown point {point!r}; one of {POINTS[1:]}")
+        with self._lock:
+            trace = self.points.get(frame_stamp_ns)
+            if trace is None:
+                return
+            trace.setdefault(point, wall_ns)
+            if point == "pose" and valid:
+                self.valid_poses.add(frame_stamp_ns)
+
+    def stage_samples(self) -> dict[str, list[int]]:
+        """Per stage (and "end_to_end"), the latencies [ns] of the frames that went through it."""
+        with self._lock:
+            traces = [dict(trace) for trace in self.points.values()]
+        samples: dict[str, list[int]] = {stage: [] for stage in STAGES}
+        samples["end_to_end"] = []
+        for trace in traces:
+            for stage, start, end in zip(STAGES, POINTS[:-1], POINTS[1:]):
+                if start in trace and end in trace:
+                    samples[stage].append(trace[end] - trace[start])
+            if "can_send" in trace:
+                samples["end_to_end"].append(trace["can_send"] - trace["published"])
+        return samples
+
+    def counts(self) -> dict[str, int]:
+        """How many traced frames reached each point (and poses marked valid)."""
+        with self._lock:
+            traces = list(self.points.values())
+            valid = len(self.valid_poses)
+        counts = {point: sum(1 for trace in traces if point in trace) for point in POINTS}
+        counts["valid_pose"] = valid
+        return counts
+
+    def summary(self) -> dict[str, object]:
+        samples = self.stage_samples()
+        counts = self.counts()
+        published = counts["published"]
+        rows = [{"stage": stage, "samples": len(values), "p50_ms": percentile_ms(values, 50),
+                 "p99_ms": percentile_ms(values, 99)} for stage, values in samples.items()]
+        return {
+            "latency": rows,
+            "frames": counts,
+            "frames_dropped": {point: published - counts[point] for point in POINTS[1:]},
+        }
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of a process so far [s] (/proc/PID/stat), None when it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def cpu_percent(before: dict[str, float | None], after: dict[str, float | None], wall_s: float) -> dict[str, float | None]:
+    return {name: (None if before.get(name) is None or after.get(name) is None
+                   else round(100.0 * (after[name] - before[name]) / wall_s, 1))  # type: ignore[operator]
+            for name in after}
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    scenario: str = "start_far"
+    seconds: float = 20.0
+    warmup_s: float = 3.0
+    out: Path | None = None
+    as_json: bool = False
+    verbose: bool = False
+
+
+class _Probe:
+    """The probe node: feeds a PipelineTrace from the topics of every stage."""
+
+    def __init__(self, robot_id: str, trace: PipelineTrace) -> None:
+        from components.node import Node
+        from interfaces import keys
+
+        self.trace = trace
+        self.first_valid_pose = threading.Event()
+        self.node = Node("bench_probe", robot_id, install_signal_handlers=False)
+        self.node.subscribe(keys.SIM_GROUND_TRUTH,
+                            lambda m: trace.frame_published(m.header.stamp_ns, m.wall_stamp_ns))
+        self.node.subscribe(keys.CAMERA_IMAGE, self._arrival("image"))
+        self.node.subscribe(keys.MATCHER_CORRESPONDENCES, self._arrival("correspondences"))
+        self.node.subscribe(keys.ESTIMATOR_POSE, self._on_pose)
+        self.node.subscribe(keys.CONTROLLER_CMD_VEL, self._arrival("command"))
+        self.node.subscribe(keys.DRIVER_WHEEL_COMMAND,
+                            lambda m: trace.reached("can_send", m.header.source_stamp_ns, m.header.stamp_ns))
+
+    def _arrival(self, point: str):  # noqa: ANN202 - a Zenoh callback
+        def on_message(message) -> None:  # noqa: ANN001 - any stamped message
+            self.trace.reached(point, message.header.source_stamp_ns, time.time_ns())
+        return on_message
+
+    def _on_pose(self, message) -> None:  # noqa: ANN001 - RelativePoseEstimate
+        self.trace.reached("pose", message.header.source_stamp_ns, time.time_ns(), valid=message.valid)
+        if message.valid:
+            self.first_valid_pose.set()
+
+    def close(self) -> None:
+        self.node.close()
+
+
+def _measure(options: BenchOptions, supervisor, trace: PipelineTrace, probe: _Probe,  # noqa: ANN001
+             result: dict[str, object]) -> None:
+    """The probe thread: wait for the pipeline to run, record the window, stop the launch."""
+    try:
+        if not probe.first_valid_pose.wait(timeout=120.0):
+            result["error"] = "no valid pose within 120 s: the pipeline did not come up"
+            return
+        time.sleep(options.warmup_s)
+        pids = supervisor.pids()
+        missing = [name for name in PIPELINE_PROCESSES if name not in pids]
+        if missing:
+            result["error"] = f"processes not running: {', '.join(missing)}"
+            return
+        before = {name: cpu_seconds(pid) for name, pid in pids.items()}
+        start = time.monotonic()
+        trace.recording = True
+        time.sleep(options.seconds)
+        trace.recording = False
+        wall = time.monotonic() - start
+        after = {name: cpu_seconds(pid) for name, pid in pids.items()}
+        time.sleep(1.0)  # let the last traced frames reach the driver
+        result.update(trace.summary())
+        result["cpu_percent_of_one_core"] = cpu_percent(before, after, wall)
+        result["window_s"] = round(wall, 2)
+    except Exception as error:  # noqa: BLE001 - reported, and the launch is stopped either way
+        result["error"] = f"probe failed: {error!r}"
+    finally:
+        supervisor.request_stop()
+
+
+def run_bench(options: BenchOptions, argv: list[str]) -> int:
+    from components.closed_loop.run import (
+        SIM_LAUNCH,
+        SimRunOptions,
+        choose_transport,
+        prepare_run,
+        reexec_in_namespace,
+    )
+    from components.launcher.spec import LaunchSpec, load_launch
+    from components.launcher.supervisor import Supervisor
+    from sim.scenario import load_scenario
+
+    transport = choose_transport("auto")
+    if transport == "udp_multicast-netns":
+        return reexec_in_namespace(argv)
+    scenario = load_scenario(options.scenario)
+    out = options.out if options.out is not None else Path(tempfile.mkdtemp(prefix="objservo-bench-pipeline-"))
+    run_options = SimRunOptions(scenario=options.scenario, out=out)
+    prepared = prepare_run(run_options, transport)
+    spec = load_launch(SIM_LAUNCH, prepared.variables)
+    spec = LaunchSpec(spec.name, tuple(p for p in spec.processes if p.name in PIPELINE_PROCESSES), spec.variables)
+
+    log_lines: list[str] = []
+
+    def printer(line: str) -> None:
+        log_lines.append(line)
+        if options.verbose:
+            print(line, flush=True)
+
+    supervisor = Supervisor(spec, printer=printer)
+    trace = PipelineTrace()
+    probe = _Probe(prepared.variables["robot"], trace)
+    result: dict[str, object] = {
+        "bench": "pipeline",
+        "scenario": scenario.scenario.name,
+        "resolution": f"{scenario.camera.width}x{scenario.camera.height}",
+        "frame_rate_hz": scenario.camera.frame_rate_hz,
+        "can_transport": prepared.transport_label,
+        "setup": "every component its own process (deploy/launch/sim.toml) on this host; Zenoh peers on "
+                 "127.0.0.1; a probe process subscribes to every stage",
+        "cpus": os.cpu_count(),
+    }
+    measurer = threading.Thread(target=_measure, args=(options, supervisor, trace, probe, result), daemon=True)
+    measurer.start()
+    try:
+        supervisor.run()
+    finally:
+        measurer.join(timeout=10.0)
+        probe.close()
+    if "error" in result:
+        print(f"objservo bench pipeline: {result['error']}", file=sys.stderr)
+        print("\n".join(log_lines[-40:]), file=sys.stderr)
+        return 1
+    if options.as_json:
+        print(json.dumps(result))
+    else:
+        print(format_table(result))
+    return 0
+
+
+def _ms(value: object) -> str:
+    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.1f}"
+
+
+def format_table(result: dict[str, object]) -> str:
+    lines = [f"pipeline at {result['resolution']}, {result['frame_rate_hz']:g} frames/s, scenario "
+             f"{result['scenario']}, CAN {result['can_transport']}, {result['window_s']} s window, "
+             f"{result['cpus']} CPUs",
+             f"{'stage':<14}{'p50 ms':>9}{'p99 ms':>9}{'frames':>8}"]
+    for row in result["latency"]:  # type: ignore[union-attr]
+        lines.append(f"{row['stage']:<14}{_ms(row['p50_ms']):>9}{_ms(row['p99_ms']):>9}{row['samples']:>8}")
+    frames = result["frames"]
+    dropped = result["frames_dropped"]
+    lines.append("frames: " + ", ".join(f"{k} {v}" for k, v in frames.items()))  # type: ignore[union-attr]
+    lines.append("dropped before: " + ", ".join(f"{k} {v}" for k, v in dropped.items()))  # type: ignore[union-attr]
+    cpu = result["cpu_percent_of_one_core"]
+    lines.append("CPU, % of one core: " + ", ".join(f"{k} {v}" for k, v in cpu.items()))  # type: ignore[union-attr]
+    return "\n".join(lines)

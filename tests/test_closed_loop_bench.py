@@ -1,0 +1,77 @@
+"""`objservo bench pipeline`: the trace arithmetic (pure) and one short real run."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from components.closed_loop.bench import POINTS, PipelineTrace, cpu_percent, cpu_seconds
+
+MS = 1_000_000
+
+
+def test_a_frame_traced_through_every_stage_gives_stage_and_end_to_end_latency() -> None:
+    trace = PipelineTrace(recording=True)
+    trace.frame_published(7, 1000 * MS)
+    for offset_ms, point in zip((2, 12, 13, 14, 16), POINTS[1:]):
+        trace.reached(point, 7, (1000 + offset_ms) * MS)
+    summary = trace.summary()
+    latency = {row["stage"]: row["p50_ms"] for row in summary["latency"]}
+    assert latency == pytest.approx({"camera": 2.0, "matcher": 10.0, "estimator": 1.0, "controller": 1.0,
+                                     "motor_driver": 2.0, "end_to_end": 16.0})
+    assert summary["frames_dropped"] == {point: 0 for point in POINTS[1:]}
+
+
+def test_frames_outside_the_window_are_not_traced_and_drops_are_counted_per_stage() -> None:
+    trace = PipelineTrace()
+    trace.frame_published(1, 10 * MS)  # before recording: ignored, and so are its later points
+    trace.reached("image", 1, 11 * MS)
+    trace.recording = True
+    for stamp in (2, 3, 4):
+        trace.frame_published(stamp, stamp * 100 * MS)
+        trace.reached("image", stamp, stamp * 100 * MS + MS)
+    trace.reached("correspondences", 2, 205 * MS)
+    trace.reached("pose", 2, 206 * MS, valid=False)
+    trace.reached("image", 2, 999 * MS)  # a second arrival of the same frame does not move its time
+    counts = trace.counts()
+    assert counts["published"] == 3 and counts["image"] == 3 and counts["pose"] == 1 and counts["valid_pose"] == 0
+    assert trace.summary()["frames_dropped"]["correspondences"] == 2
+    samples = trace.stage_samples()
+    assert samples["camera"] == [MS, MS, MS] and samples["end_to_end"] == []
+    with pytest.raises(ValueError, match="unknown point"):
+        trace.reached("published", 2, 0)
+
+
+def test_cpu_time_is_read_for_a_live_process_and_none_for_a_gone_one() -> None:
+    mine = cpu_seconds(os.getpid())
+    assert mine is not None and mine > 0.0
+    assert cpu_seconds(2**22 + 12345) is None
+    assert cpu_percent({"a": 1.0, "b": None}, {"a": 1.5, "b": 2.0}, 2.0) == {"a": 25.0, "b": None}
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_bench_pipeline_runs_the_system_and_reports_every_stage(tmp_path: Path) -> None:
+    objservo = shutil.which("objservo", path=str(Path(sys.executable).parent)) or "objservo"
+    result = subprocess.run([objservo, "bench", "pipeline", "--json", "--seconds", "6", "--warmup", "1",
+                             "--out", str(tmp_path)], capture_output=True, text=True, timeout=240)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["bench"] == "pipeline" and report["resolution"] == "640x480"
+    rows = {row["stage"]: row for row in report["latency"]}
+    assert set(rows) == {"camera", "matcher", "estimator", "controller", "motor_driver", "end_to_end"}
+    assert all(row["samples"] > 20 and row["p50_ms"] > 0.0 for row in rows.values()), rows
+    # The end-to-end time is the chain of the stages (medians of a sum ≥ the largest part's median).
+    assert rows["end_to_end"]["p50_ms"] >= max(rows[s]["p50_ms"] for s in rows if s != "end_to_end")
+    assert report["frames"]["published"] >= 6 * 25  # 30 frames/s over 6 s, a few lost to start-up
+    cpu = report["cpu_percent_of_one_core"]
+    assert set(cpu) == {"sim", "camera", "matcher", "estimator", "controller", "motor_driver"}
+    assert all(value is not None and value > 0.0 for value in cpu.values())

@@ -1,0 +1,83 @@
+"""The product's acceptance: `objservo sim SCENARIO --out DIR` end to end, every component its own process.
+
+Each run is the README's main command as a user types it (the CAN transport
+it picks, socketcan on vcan0 or udp_multicast in a private network namespace,
+is whatever this host allows), scored from the simulator's ground truth.
+Tolerances are the issue's: 1 cm / 0.5° (2 cm / 1° for a model taught from two
+views); the robot must stop within 0.3 s of losing the object.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.zenoh, pytest.mark.timeout(400)]
+
+OBJSERVO = shutil.which("objservo", path=str(Path(sys.executable).parent)) or "objservo"
+WALL_LIMIT_S = 180.0  # each scenario finishes in under 3 minutes of wall time
+
+
+def run_sim(out: Path, scenario: str, *extra: str) -> dict:
+    try:
+        result = subprocess.run([OBJSERVO, "sim", scenario, "--out", str(out), *extra],
+                                capture_output=True, text=True, timeout=WALL_LIMIT_S)
+    except subprocess.TimeoutExpired as error:
+        pytest.fail(f"objservo sim {scenario} ran past {WALL_LIMIT_S:.0f} s:\n{(error.stdout or b'')[-4000:]!r}")
+    summary_file = out / "summary.json"
+    assert summary_file.exists(), f"no summary ({result.returncode}):\n{result.stdout[-6000:]}\n{result.stderr[-3000:]}"
+    summary = json.loads(summary_file.read_text())
+    summary["_log"] = result.stdout[-6000:]
+    summary["_returncode"] = result.returncode
+    return summary
+
+
+def assert_parked(summary: dict, position_m: float = 0.01, heading_deg: float = 0.5) -> None:
+    context = json.dumps({k: v for k, v in summary.items() if k != "_log"}, indent=1) + "\n" + summary["_log"]
+    assert summary["converged"], context
+    assert summary["final_position_error_m"] <= position_m, context
+    assert summary["final_heading_error_deg"] <= heading_deg, context
+    assert summary["_returncode"] == 0, context
+
+
+def assert_traced(summary: dict, out: Path) -> None:
+    """The run left what the README promises: a plot, frames matched, latency traced to the CAN frame."""
+    assert (out / "trajectory.png").stat().st_size > 10_000
+    assert summary["can_transport"] in ("socketcan:vcan0", "udp_multicast:netns-lo")
+    assert 0 < summary["frames_with_object_matched"] <= summary["frames"]
+    latency = summary["latency_ms"]
+    assert latency["samples"] > 100 and 0.0 < latency["p50"] <= latency["p99"] < 1000.0
+
+
+@pytest.mark.parametrize("scenario", ["start_left", "start_right", "start_far"])
+def test_the_robot_parks_from_each_shipped_start(tmp_path: Path, scenario: str) -> None:
+    summary = run_sim(tmp_path, scenario)
+    assert_parked(summary)
+    assert_traced(summary, tmp_path)
+    assert summary["time_to_park_s"] is not None and summary["path_length_m"] > 1.0
+
+
+def test_the_bed_pushed_mid_run_moves_the_goal_and_the_robot_parks_at_the_new_one(tmp_path: Path) -> None:
+    summary = run_sim(tmp_path, "bed_pushed")
+    assert_parked(summary)
+    # Scored after the push ended (23 s): the robot re-converged to where the goal went.
+    assert summary["sim_time_s"] > 23.0 and summary["time_to_park_s"] is not None
+
+
+def test_the_robot_stops_when_the_object_is_hidden_and_parks_after_it_returns(tmp_path: Path) -> None:
+    summary = run_sim(tmp_path, "object_hidden")
+    stops = summary["stop_after_loss_s"]
+    assert len(stops) == 1 and stops[0] is not None and stops[0] <= 0.3, summary
+    assert_parked(summary)
+
+
+def test_a_model_taught_from_two_views_parks_within_two_centimetres_and_one_degree(tmp_path: Path) -> None:
+    summary = run_sim(tmp_path, "start_left", "--teach", "two-view")
+    assert_parked(summary, position_m=0.02, heading_deg=1.0)
+    model_report = (tmp_path / "config" / "model.npz")
+    assert model_report.exists() and "two_view" in summary["_log"]
