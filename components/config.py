@@ -52,11 +52,12 @@ def decode_config(document: object, struct: type[S], *, source: str = "<config>"
     try:
         return msgspec.convert(document, struct)
     except msgspec.ValidationError as problem:
-        raise error(f"{source}: {explain_validation_error(str(problem))}") from None
+        raise error(f"{source}: {explain_validation_error(str(problem), document)}") from None
 
 
-def explain_validation_error(message: str) -> str:
-    """msgspec's 'Expected `int`, got `str` - at `$.images.rate_hz`' → 'images.rate_hz: Expected ...'."""
+def explain_validation_error(message: str, document: object = None) -> str:
+    """msgspec's 'Expected `float` > 0.0 - at `$.limits.max_linear_m_s`' →
+    'limits.max_linear_m_s: Expected `float` > 0.0, got -1' (the value from `document` when given)."""
     match = re.search(r" - at `\$\.?(.*)`$", message)
     if not match:
         return message
@@ -68,7 +69,26 @@ def explain_validation_error(message: str) -> str:
         if found:
             name = found.group(1)
             return f"{match.group(1) + '.' if match.group(1) else ''}{name}: {what}"
+    value = _lookup(document, match.group(1))
+    if value is not _MISSING and "got" not in detail and not isinstance(value, dict):
+        detail += f", got {value!r}"
     return f"{key}: {detail}"
+
+
+_MISSING = object()
+
+
+def _lookup(document: object, key: str) -> object:
+    """The value at a msgspec path like `limits.max_linear_m_s` or `recovery.auto_clear_errors[1]`."""
+    value = document
+    if not key:
+        return _MISSING
+    for part in key.replace("[", ".").replace("]", "").split("."):
+        try:
+            value = value[int(part)] if isinstance(value, list) else value[part]  # type: ignore[index]
+        except (KeyError, IndexError, ValueError, TypeError):
+            return _MISSING
+    return value
 
 
 def resolve(base: Path, value: str) -> Path:

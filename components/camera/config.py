@@ -5,78 +5,23 @@ naming the file and its key (``images.rate_hz``).  Paths in the file are
 relative to the file's own folder.  `default.toml` beside this module shows
 every key.
 
-`load_toml_config` is the loader itself (TOML → msgspec Struct with key-naming
-errors); the matcher's configuration uses it too.
+The loader is components/config.py's, shared by every component.
 """
 
 from __future__ import annotations
 
 import os
-import re
-import tomllib
 from pathlib import Path
-from typing import Annotated, Literal, TypeVar
+from typing import Annotated, Literal
 
 import msgspec
 
+from components.config import ConfigError, RateHz, RobotId, load_toml_config, resolve
+
+__all__ = ["CameraConfig", "ConfigError", "DEFAULT_CONFIG_PATH", "load_camera_config", "resolve"]
+
 DEFAULT_CONFIG_PATH = Path(__file__).with_name("default.toml")
-S = TypeVar("S", bound=msgspec.Struct)
-
-RobotId = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_\-]{1,64}$")]
-RateHz = Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)]
 Encoding = Literal["bgr8", "mono8"]
-
-
-class ConfigError(ValueError):
-    """A configuration that must not be run; the message names the file and the key."""
-
-
-def load_toml_config(path: str | os.PathLike[str], struct: type[S], error: type[ValueError] = ConfigError) -> S:
-    """Decode a TOML file into `struct`; `error` names the file and the offending key."""
-    path = Path(path)
-    try:
-        document = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise error(f"{path}: no such configuration file") from None
-    except (OSError, UnicodeDecodeError) as problem:
-        raise error(f"{path}: cannot be read ({problem})") from None
-    except tomllib.TOMLDecodeError as problem:
-        raise error(f"{path}: not valid TOML ({problem})") from None
-    return decode_config(document, struct, source=str(path), error=error)
-
-
-def decode_config(document: object, struct: type[S], *, source: str = "<config>",
-                  error: type[ValueError] = ConfigError) -> S:
-    try:
-        return msgspec.convert(document, struct)
-    except msgspec.ValidationError as problem:
-        raise error(f"{source}: {_with_key(str(problem))}") from None
-
-
-def _with_key(message: str) -> str:
-    """msgspec's 'Expected `int`, got `str` - at `$.images.rate_hz`' → 'images.rate_hz: Expected ...'."""
-    match = re.search(r" - at `\$\.?(.*)`$", message)
-    if not match:
-        return message
-    key = match.group(1) or "(top level)"
-    detail = message[: match.start()]
-    unknown = re.match(r"Object contains unknown field `(.+)`", detail)
-    if unknown:
-        name = unknown.group(1)
-        full = f"{match.group(1)}.{name}" if match.group(1) else name
-        return f"{full}: unknown key (a typo?)"
-    missing = re.match(r"Object missing required field `(.+)`", detail)
-    if missing:
-        name = missing.group(1)
-        full = f"{match.group(1)}.{name}" if match.group(1) else name
-        return f"{full}: required key is missing"
-    return f"{key}: {detail}"
-
-
-def resolve(base: Path, value: str) -> Path:
-    """A path from the configuration, relative to the configuration file's folder."""
-    path = Path(os.path.expanduser(value))
-    return path if path.is_absolute() else (base / path)
 
 
 class _Section(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

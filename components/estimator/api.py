@@ -32,7 +32,6 @@ from components.estimator.errors import EstimationError, Reason, Status
 from components.estimator.refine import (
     DEGENERATE_NORMALIZED_DET,
     RefinedPose,
-    ReprojectionModel,
     inverse_symmetric3,
     make_reprojection_model,
     normalized_determinant,

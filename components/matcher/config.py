@@ -12,7 +12,7 @@ from typing import Annotated, Literal
 
 import msgspec
 
-from components.camera.config import RobotId, load_toml_config
+from components.config import RobotId, load_toml_config
 from components.matcher.core import MatcherSettings
 
 DEFAULT_CONFIG_PATH = Path(__file__).with_name("default.toml")

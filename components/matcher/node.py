@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from components.camera.calibration_file import pinhole_camera
-from components.camera.config import resolve
+from components.config import resolve
 from components.camera.sources import image_array
 from components.matcher.config import MatcherConfig
 from components.matcher.core import FeatureMatcher, MatchResult

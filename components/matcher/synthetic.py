@@ -106,7 +106,6 @@ def bed_like_box(seed: int = 0, distance: float = 2.0, texture_px_per_m: float =
     Z = +camera_height); the box spans floor to `height`, so part of its face is
     at the camera's height (y* ≈ 0), as with a real bed.
     """
-    floor = camera_height
     top = camera_height - height
 
     def tex(w_m: float, h_m: float, s: int) -> UInt8Image:

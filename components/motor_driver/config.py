@@ -16,6 +16,7 @@ from typing import Annotated, Any, Literal
 
 import msgspec
 
+from components.config import decode_config
 from interfaces.odrive_can import MAX_NODE_ID, AxisError
 
 DEFAULT_CONFIG_PATH = Path(__file__).with_name("default.toml")
@@ -182,10 +183,7 @@ def _check_relations(config: DriverConfig) -> list[tuple[str, str]]:
 
 def parse_config(data: dict[str, Any], source: str = "<config>") -> DriverConfig:
     """A checked DriverConfig from a decoded TOML document, or ConfigError naming the bad key."""
-    try:
-        config = msgspec.convert(data, DriverConfig)
-    except msgspec.ValidationError as error:
-        raise ConfigError(f"{source}: {_explain(str(error), data)}") from None
+    config = decode_config(data, DriverConfig, source=source, error=ConfigError)
     for section in (config.geometry, config.limits, config.timing, config.can, config.odometry):
         for name in section.__struct_fields__:
             value = getattr(section, name)
@@ -209,21 +207,3 @@ def load_config(path: Path | str | None = None) -> DriverConfig:
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path}: not valid TOML: {error}") from None
     return parse_config(data, str(path))
-
-
-def _explain(message: str, data: dict[str, Any]) -> str:
-    """msgspec's "Expected `float` > 0.0 - at `$.limits.max_linear_m_s`" →
-    "limits.max_linear_m_s: Expected `float` > 0.0, got nan"."""
-    text, sep, where = message.rpartition(" - at `")
-    if not sep:
-        return message
-    key = where.rstrip("`").removeprefix("$").removeprefix(".")
-    value: Any = data
-    for part in key.replace("[", ".").replace("]", "").split("."):
-        try:
-            value = value[int(part)] if isinstance(value, list) else value[part]
-        except (KeyError, IndexError, ValueError, TypeError):
-            return f"{key or 'top level'}: {text}"
-    if "got" not in text and "value" not in text and not isinstance(value, dict):
-        text += f", got {value!r}"
-    return f"{key or 'top level'}: {text}"
