@@ -13,6 +13,8 @@ Pure: the scorer node feeds it messages, tests feed it synthetic ones.
 - latency: from the camera frame's publication (wall clock, GroundTruth.wall_stamp_ns)
   to the motor driver's CAN send of a command derived from it
   (WheelCommand.header.stamp_ns, wall clock), matched by the camera stamp;
+- estimate error: each valid pose against the true relative pose of its own
+  frame (matched by the camera stamp): how good the estimator is in the loop;
 - stop after loss: for each window in which the object was hidden, how long
   after the loss the robot's speed fell below `stopped_speed` (simulation time).
 """
@@ -63,6 +65,8 @@ class RunScore:
     _t0_ns: int | None = None
     _frame_wall_ns: dict[int, int] = field(default_factory=dict)
     _latency_seen: set[int] = field(default_factory=set)
+    _truth_by_stamp: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+    estimate_errors: list[tuple[float, float]] = field(default_factory=list)  # (position [m], heading [rad])
 
     def add_truth(self, truth: GroundTruth) -> None:
         stamp = truth.header.stamp_ns
@@ -73,6 +77,10 @@ class RunScore:
             if len(self._frame_wall_ns) > 4096:  # a command derives from a recent frame
                 for old in sorted(self._frame_wall_ns)[:1024]:
                     del self._frame_wall_ns[old]
+        self._truth_by_stamp[stamp] = (truth.theta, truth.t_x, truth.t_y)
+        if len(self._truth_by_stamp) > 4096:  # a pose derives from a recent frame
+            for old in sorted(self._truth_by_stamp)[:1024]:
+                del self._truth_by_stamp[old]
         self.samples.append(TrajectorySample(
             t_s=(stamp - self._t0_ns) * 1e-9, x=truth.robot.x, y=truth.robot.y, yaw=truth.robot.yaw,
             object_x=truth.object.x, object_y=truth.object.y, object_yaw=truth.object.yaw,
@@ -83,6 +91,26 @@ class RunScore:
     def add_pose(self, pose: RelativePoseEstimate) -> None:
         self.poses += 1
         self.valid_poses += int(pose.valid)
+        truth = self._truth_by_stamp.get(pose.header.source_stamp_ns)
+        if pose.valid and truth is not None:
+            theta, t_x, t_y = truth
+            self.estimate_errors.append((math.hypot(pose.t_x - t_x, pose.t_y - t_y),
+                                         abs(math.remainder(pose.theta - theta, math.tau))))
+
+    def estimate_error_summary(self) -> dict[str, float | int | None]:
+        """p50 / p99 / max of the valid poses' errors against the truth of their frames [mm, °]."""
+        if not self.estimate_errors:
+            return {"samples": 0, "position_mm_p50": None, "position_mm_p99": None, "position_mm_max": None,
+                    "heading_deg_p50": None, "heading_deg_p99": None, "heading_deg_max": None}
+        errors = np.array(self.estimate_errors)
+        position_mm, heading_deg = errors[:, 0] * 1e3, np.degrees(errors[:, 1])
+        return {"samples": int(errors.shape[0]),
+                "position_mm_p50": float(np.percentile(position_mm, 50)),
+                "position_mm_p99": float(np.percentile(position_mm, 99)),
+                "position_mm_max": float(position_mm.max()),
+                "heading_deg_p50": float(np.percentile(heading_deg, 50)),
+                "heading_deg_p99": float(np.percentile(heading_deg, 99)),
+                "heading_deg_max": float(heading_deg.max())}
 
     def add_wheel_command(self, command: WheelCommand) -> None:
         """The first CAN send derived from each camera frame gives that frame's latency."""
@@ -177,6 +205,7 @@ class RunScore:
                 "p99": float(np.percentile(latencies, 99)) if latencies.size else None,
                 "samples": int(latencies.size),
             },
+            "estimate_error": self.estimate_error_summary(),
             "stop_after_loss_s": self.stop_delays_after_loss_s(),
             "sim_time_s": self.sim_time_s,
             "tolerance": {"position_m": self.tolerance.position_m, "heading_deg": self.tolerance.heading_deg},

@@ -33,6 +33,7 @@ def run_controller(config_path: Path, settings: ZenohSettings) -> int:
     loop = ControlLoop(law, LoopTiming(max_pose_age_s=config.max_pose_age_s, nominal_dt_s=config.nominal_dt_s,
                                        max_dt_s=config.max_dt_s))
     lock = threading.Lock()
+    pose_arrived = threading.Event()
     last_pose = RelativePose(0.0, 0.0, 0.0)
 
     with Node("controller", config.robot_id, settings, status_period_s=config.status_period_s) as node:
@@ -47,6 +48,7 @@ def run_controller(config_path: Path, settings: ZenohSettings) -> int:
                     last_pose = pose
                 loop.on_pose(PoseSample(pose, estimate.valid, estimate.header.source_stamp_ns,
                                         time.monotonic(), estimate.status))
+            pose_arrived.set()  # decide now, not at the next tick: a tick's wait is pure latency
 
         node.subscribe(ESTIMATOR_POSE, on_pose)
         node.set_health(ComponentHealth.OK, f"law {law.name}")
@@ -54,6 +56,7 @@ def run_controller(config_path: Path, settings: ZenohSettings) -> int:
         next_tick = time.monotonic()
         previous_mode: ControllerMode | None = None
         while not node.stop_requested:
+            pose_arrived.clear()  # before the tick: a pose arriving during it wakes the next one
             with lock:
                 decision = loop.tick(time.monotonic())
                 pose = last_pose
@@ -73,8 +76,13 @@ def run_controller(config_path: Path, settings: ZenohSettings) -> int:
             next_tick += period
             delay = next_tick - time.monotonic()
             if delay < -period:  # fell behind (a pause): do not burst to catch up
+                next_tick = time.monotonic() + period
+                delay = period
+            if delay < 0.0:
+                continue
+            # The next tick, or a new pose, whichever comes first; the tick keeps staleness and
+            # the command stream going when poses stop.
+            if pose_arrived.wait(delay):
                 next_tick = time.monotonic()
-                delay = 0.0
-            node.wait(max(delay, 0.0))
         commands.publish(VelocityCommand(header=commands.header(frame_id="body"), v=0.0, omega=0.0))
     return 0

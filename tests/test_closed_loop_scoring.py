@@ -1,0 +1,97 @@
+"""Scoring a simulated run from ground truth (components/closed_loop/scoring.py), on synthetic messages."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from components.closed_loop.scoring import RunScore
+from interfaces.messages import GroundTruth, Header, Pose2DMsg, RelativePoseEstimate, WheelCommand
+
+FRAME_NS = 33_333_333
+ORIGIN = Pose2DMsg(x=0.0, y=0.0, yaw=0.0)
+
+
+def truth(index: int, x: float, error_m: float, *, visible: bool = True, object_y: float = 0.0,
+          wall_ns: int = 0) -> GroundTruth:
+    stamp = (index + 1) * FRAME_NS
+    return GroundTruth(header=Header(stamp_ns=stamp, seq=index, source_stamp_ns=stamp, frame_id="world"),
+                       robot=Pose2DMsg(x=x, y=0.0, yaw=0.0), camera=Pose2DMsg(x=x, y=0.0, yaw=0.0),
+                       object=Pose2DMsg(x=0.0, y=object_y, yaw=0.0), goal_camera=ORIGIN,
+                       theta=0.0, t_x=error_m, t_y=0.0, z0=0.0, z1=0.0, z2=-error_m,
+                       object_visible=visible, wall_stamp_ns=wall_ns)
+
+
+def pose(index: int, t_x: float, theta: float = 0.0, valid: bool = True) -> RelativePoseEstimate:
+    stamp = (index + 1) * FRAME_NS
+    return RelativePoseEstimate(header=Header(stamp_ns=stamp, seq=index, source_stamp_ns=stamp, frame_id="camera"),
+                                theta=theta, t_x=t_x, t_y=0.0, covariance=[0.0] * 9, inliers=50, matches=60,
+                                rms_reprojection_px=0.5, method="robust+refine", valid=valid)
+
+
+def test_a_run_that_reaches_the_goal_and_stays_is_converged_from_the_first_frame_in_tolerance() -> None:
+    score = RunScore()
+    for i in range(100):  # 1 m/s·(frame) towards the goal, in tolerance from frame 60 on
+        error = max(0.0, 0.6 - 0.01 * i) + 0.002
+        score.add_truth(truth(i, error, error))
+    summary = score.summary("test")
+    assert summary["converged"] is True
+    assert summary["time_to_park_s"] == pytest.approx(60 * FRAME_NS * 1e-9 - 0.0, abs=2 * FRAME_NS * 1e-9)
+    assert summary["final_position_error_m"] == pytest.approx(0.002)
+    assert summary["path_length_m"] == pytest.approx(0.6, abs=1e-9)
+
+
+def test_a_run_that_leaves_the_tolerance_at_the_end_has_not_converged() -> None:
+    score = RunScore()
+    for i in range(50):
+        score.add_truth(truth(i, 0.0, 0.002 if i < 49 else 0.05))
+    assert score.summary("test")["converged"] is False and score.time_to_park_s() is None
+
+
+def test_time_to_park_counts_from_the_objects_last_move() -> None:
+    score = RunScore()
+    for i in range(90):
+        object_y = 0.0 if i < 30 else min(0.3, 0.01 * (i - 30))  # pushed from frame 30 to 60
+        score.add_truth(truth(i, 0.0, 0.002, object_y=object_y))
+    assert score.last_object_motion_s() == pytest.approx(60 * FRAME_NS * 1e-9)  # y reaches 0.3 at frame 60
+    assert score.time_to_park_s() == pytest.approx(60 * FRAME_NS * 1e-9)
+
+
+def test_latency_is_the_first_can_send_of_each_frame_against_that_frames_publication() -> None:
+    score = RunScore()
+    score.add_truth(truth(0, 1.0, 1.0, wall_ns=10_000_000))
+    score.add_truth(truth(1, 1.0, 1.0, wall_ns=43_000_000))
+    header = lambda index, stamp_ns: Header(stamp_ns=stamp_ns, seq=0, source_stamp_ns=(index + 1) * FRAME_NS)  # noqa: E731
+    score.add_wheel_command(WheelCommand(header=header(0, 60_000_000), left_rad_s=1.0, right_rad_s=1.0))
+    score.add_wheel_command(WheelCommand(header=header(0, 99_000_000), left_rad_s=1.0, right_rad_s=1.0))  # repeat
+    score.add_wheel_command(WheelCommand(header=header(1, 80_000_000), left_rad_s=1.0, right_rad_s=1.0))
+    score.add_wheel_command(WheelCommand(header=header(7, 80_000_000), left_rad_s=1.0, right_rad_s=1.0))  # unknown
+    assert score.latencies_ms == pytest.approx([50.0, 37.0])
+
+
+def test_estimate_errors_compare_each_valid_pose_with_the_truth_of_its_own_frame() -> None:
+    score = RunScore()
+    for i in range(3):
+        score.add_truth(truth(i, 1.0 - 0.1 * i, 1.0 - 0.1 * i))
+    score.add_pose(pose(0, 1.003))
+    score.add_pose(pose(1, 0.9, theta=math.radians(0.2)))
+    score.add_pose(pose(2, 5.0, valid=False))  # not valid: not an estimate to judge
+    score.add_pose(pose(9, 0.0))  # no truth for that frame
+    errors = score.estimate_error_summary()
+    assert errors["samples"] == 2
+    assert errors["position_mm_max"] == pytest.approx(3.0)
+    assert errors["heading_deg_max"] == pytest.approx(0.2)
+    assert score.summary("t")["frames_with_object_matched"] == 3
+
+
+def test_the_stop_after_a_loss_is_timed_from_the_frame_the_object_disappears() -> None:
+    score = RunScore()
+    x = 0.0
+    for i in range(60):
+        hidden = 20 <= i < 40
+        speed = 0.3 if i < 24 else 0.0  # the robot keeps going 4 frames after the loss, then stops
+        x += speed * FRAME_NS * 1e-9
+        score.add_truth(truth(i, x, 1.0, visible=not hidden))
+    (delay,) = score.stop_delays_after_loss_s()
+    assert delay == pytest.approx(4 * FRAME_NS * 1e-9, abs=1.5 * FRAME_NS * 1e-9)
