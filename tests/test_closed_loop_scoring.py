@@ -94,4 +94,5 @@ def test_the_stop_after_a_loss_is_timed_from_the_frame_the_object_disappears() -
         x += speed * FRAME_NS * 1e-9
         score.add_truth(truth(i, x, 1.0, visible=not hidden))
     (delay,) = score.stop_delays_after_loss_s()
+    assert score.speeds_at_loss_m_s() == pytest.approx([0.3])
     assert delay == pytest.approx(4 * FRAME_NS * 1e-9, abs=1.5 * FRAME_NS * 1e-9)

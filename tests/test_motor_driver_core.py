@@ -93,6 +93,30 @@ def test_acceleration_ramps_from_zero_at_the_limit_then_holds() -> None:
     assert outputs[-1] == pytest.approx(Twist(0.5, 1.0))
 
 
+def test_slowing_down_brakes_at_the_deceleration_limit_and_a_reversal_passes_through_zero() -> None:
+    braking = MotionLimits(**{**vars(LIMITS), "max_linear_decel_m_s2": 2.5, "max_angular_decel_rad_s2": 10.0})
+    s = CommandShaper(braking, MAPPING, timeout_s=10.0, max_dt_s=PERIOD)
+    s.update(0.0)
+    s.set_target(0.4, 1.0, 0.0)
+    for k in range(1, 30):
+        s.update(PERIOD * k)
+    assert s.current == pytest.approx(Twist(0.4, 1.0))
+    now = 29 * PERIOD
+    s.set_target(0.0, 0.0, now)
+    slowing = [s.update(now + PERIOD * k).twist for k in range(1, 6)]
+    # 2.5 m/s² and 10 rad/s² down (0.05 m/s and 0.2 rad/s a period), not the 1.0 / 4.0 of speeding up.
+    assert [t.v for t in slowing] == pytest.approx([0.35, 0.30, 0.25, 0.20, 0.15])
+    assert [t.omega for t in slowing] == pytest.approx([0.8, 0.6, 0.4, 0.2, 0.0])
+    s.set_target(-0.4, 0.0, now + 5 * PERIOD)
+    reversing = [s.update(now + PERIOD * k).twist.v for k in range(6, 12)]
+    assert reversing == pytest.approx([0.10, 0.05, 0.0, -0.02, -0.04, -0.06])  # brake to 0, then accelerate
+
+
+def test_without_braking_limits_slowing_down_uses_the_acceleration_limits() -> None:
+    assert LIMITS.max_linear_decel_m_s2 == LIMITS.max_linear_accel_m_s2
+    assert LIMITS.max_angular_decel_rad_s2 == LIMITS.max_angular_accel_rad_s2
+
+
 def test_a_gap_between_updates_does_not_allow_a_jump() -> None:
     s = shaper(timeout_s=10.0)
     s.update(0.0)

@@ -298,21 +298,21 @@ def test_constructor_checks() -> None:
 class LiveDevice:
     """sim.device.DeviceLoop on a virtual bus in its own thread, with a host bus for the test."""
 
-    def __init__(self, watchdog_s: float = 0.2) -> None:
+    def __init__(self, watchdog_s: float = 0.2, can_settings: CanSettings | None = None) -> None:
         scenario = scenario_from_tables({
             "scenario": {"name": "t", "duration_s": 600.0, "seed": 0},
             "odrive": {"left_node_id": LEFT, "right_node_id": RIGHT, "watchdog_timeout_s": watchdog_s},
             "robot": {"start": {"x": 0.0, "y": 0.0, "yaw_deg": 0.0}},
         })
-        channel = f"test-sim-device-{uuid.uuid4().hex}"
+        settings = can_settings or CanSettings("virtual", f"test-sim-device-{uuid.uuid4().hex}")
         self.physics = Physics(scenario)
         self.frames: queue.Queue = queue.Queue(maxsize=1)
         self.stop = threading.Event()
         self.health: list[str] = []
-        self.loop = DeviceLoop(self.physics, CanSettings("virtual", channel), SimClock(1.0, time.monotonic()),
+        self.loop = DeviceLoop(self.physics, settings, SimClock(1.0, time.monotonic()),
                                self.frames, self.stop, lambda name, n: None,
                                lambda health, detail: self.health.append(health.value))
-        self.host = can.Bus(interface="virtual", channel=channel)
+        self.host = can.Bus(interface=settings.interface, channel=settings.channel)
         self.thread = threading.Thread(target=self.loop.run, daemon=True)
         self.drain = threading.Thread(target=self._drain_frames, daemon=True)  # stands in for the renderer
 

@@ -16,7 +16,8 @@ Pure: the scorer node feeds it messages, tests feed it synthetic ones.
 - estimate error: each valid pose against the true relative pose of its own
   frame (matched by the camera stamp): how good the estimator is in the loop;
 - stop after loss: for each window in which the object was hidden, how long
-  after the loss the robot's speed fell below `stopped_speed` (simulation time).
+  after the loss no wheel moved faster than `stopped_speed` (|v| + |ω|·r, r the
+  half track; simulation time), and the speed it braked from.
 """
 
 from __future__ import annotations
@@ -58,6 +59,9 @@ class RunScore:
 
     tolerance: Tolerance = field(default_factory=Tolerance)
     stopped_speed_m_s: float = 0.01
+    # "Stopped": no wheel faster than stopped_speed, the wheels this far from the centre
+    # (the simulated robot's half track): |v| + |ω|·r below it.
+    wheel_offset_m: float = 0.2
     samples: list[TrajectorySample] = field(default_factory=list)
     valid_poses: int = 0
     poses: int = 0
@@ -164,6 +168,14 @@ class RunScore:
         xy = np.array([(s.x, s.y) for s in self.samples])
         return float(np.sum(np.hypot(*np.diff(xy, axis=0).T)))
 
+    def speeds_at_loss_m_s(self) -> list[float]:
+        """For each hidden window: the robot's speed as the object disappeared (what it had to brake from)."""
+        speeds = []
+        for a, b in zip(self.samples, self.samples[1:]):
+            if a.visible and not b.visible and b.t_s > a.t_s:
+                speeds.append(math.hypot(b.x - a.x, b.y - a.y) / (b.t_s - a.t_s))
+        return speeds
+
     def stop_delays_after_loss_s(self) -> list[float | None]:
         """For each hidden window: time from the loss to the robot's speed below stopped_speed."""
         delays: list[float | None] = []
@@ -177,8 +189,9 @@ class RunScore:
                 while j + 1 < n and not self.samples[j].visible:
                     a, b = self.samples[j], self.samples[j + 1]
                     dt = b.t_s - a.t_s
-                    if dt > 0 and math.hypot(b.x - a.x, b.y - a.y) / dt < self.stopped_speed_m_s \
-                            and abs(b.yaw - a.yaw) / dt < 0.01:
+                    speed = math.hypot(b.x - a.x, b.y - a.y) / dt if dt > 0 else math.inf
+                    turn = abs(math.remainder(b.yaw - a.yaw, math.tau)) / dt if dt > 0 else math.inf
+                    if speed + turn * self.wheel_offset_m < self.stopped_speed_m_s:
                         delay = a.t_s - lost_at
                         break
                     j += 1
@@ -207,6 +220,7 @@ class RunScore:
             },
             "estimate_error": self.estimate_error_summary(),
             "stop_after_loss_s": self.stop_delays_after_loss_s(),
+            "speed_at_loss_m_s": self.speeds_at_loss_m_s(),
             "sim_time_s": self.sim_time_s,
             "tolerance": {"position_m": self.tolerance.position_m, "heading_deg": self.tolerance.heading_deg},
             "can_transport": can_transport,

@@ -97,7 +97,8 @@ def _run_mode(mode: str, send_on_command: bool, interface: str, channel: str, co
         "can": {"interface": interface, "channel": channel},
         "timing": {"send_on_command": send_on_command, "status_period_s": 0.2,
                    "command_timeout_s": max(0.2, 3.0 / rate_hz)},
-        "limits": {"max_linear_accel_m_s2": 1e6, "max_angular_accel_rad_s2": 1e6},
+        "limits": {"max_linear_accel_m_s2": 1e6, "max_angular_accel_rad_s2": 1e6,
+                   "max_linear_decel_m_s2": 1e6, "max_angular_decel_rad_s2": 1e6},
     })
     mapping = mapping_from_config(config)
     left_id = config.axes.left_node_id

@@ -77,6 +77,8 @@ class LimitsSection(_Section, frozen=True):
     max_angular_rad_s: Positive = 1.5
     max_linear_accel_m_s2: Positive = 1.0
     max_angular_accel_rad_s2: Positive = 4.0
+    max_linear_decel_m_s2: Positive = 2.5  # slowing down (a stop) may brake harder than it speeds up
+    max_angular_decel_rad_s2: Positive = 10.0
     # At the motor: a (v, ω) that would need more is scaled down, keeping its curvature.
     max_motor_turns_s: Positive = 20.0
 

@@ -57,7 +57,8 @@ def policy_from_config(config: DriverConfig) -> SupervisorPolicy:
 def limits_from_config(config: DriverConfig) -> MotionLimits:
     limits = config.limits
     return MotionLimits(limits.max_linear_m_s, limits.max_angular_rad_s, limits.max_linear_accel_m_s2,
-                        limits.max_angular_accel_rad_s2, limits.max_motor_turns_s)
+                        limits.max_angular_accel_rad_s2, limits.max_motor_turns_s,
+                        limits.max_linear_decel_m_s2, limits.max_angular_decel_rad_s2)
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,8 @@ fake clock:
 - acceleration limits: the output moves towards the target by at most
   a·dt (linear) and α·dt (angular) per update, dt being the time since the
   previous update, capped at one command period so a gap never allows a jump;
+  slowing down (towards zero) uses the braking limits instead, which may be
+  higher: a stop, a lost object, must not wait for a gentle ramp;
 - command timeout: with no command for `timeout_s` the output is zero at once
   (a stop must not wait for a ramp), and the next command ramps up from zero.
 """
@@ -35,8 +37,14 @@ class MotionLimits:
     max_linear_accel_m_s2: float
     max_angular_accel_rad_s2: float
     max_motor_turns_s: float
+    max_linear_decel_m_s2: float | None = None  # None: the acceleration limit
+    max_angular_decel_rad_s2: float | None = None
 
     def __post_init__(self) -> None:
+        if self.max_linear_decel_m_s2 is None:
+            object.__setattr__(self, "max_linear_decel_m_s2", self.max_linear_accel_m_s2)
+        if self.max_angular_decel_rad_s2 is None:
+            object.__setattr__(self, "max_angular_decel_rad_s2", self.max_angular_accel_rad_s2)
         for name, value in vars(self).items():
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {value}")
@@ -62,6 +70,15 @@ class ShapedOutput:
 
 def _step_towards(current: float, target: float, max_step: float) -> float:
     return current + max(-max_step, min(max_step, target - current))
+
+
+def _ramp(current: float, target: float, accel_step: float, decel_step: float) -> float:
+    """One update towards target: speeding up by at most accel_step, slowing down by at most
+    decel_step; a reversal slows to zero first, then speeds up the other way."""
+    if current == 0.0 or (target * current > 0.0 and abs(target) >= abs(current)):
+        return _step_towards(current, target, accel_step)
+    slowed = _step_towards(current, target if target * current > 0.0 else 0.0, decel_step)
+    return 0.0 if abs(slowed) < 1e-12 else slowed  # a rounding residue is stopped, not still moving
 
 
 class CommandShaper:
@@ -125,9 +142,12 @@ class CommandShaper:
             self._current = ZERO
             return ShapedOutput(ZERO, False, 0, False)
         assert self._target is not None
-        v = _step_towards(self._current.v, self._target.v, self.limits.max_linear_accel_m_s2 * dt)
-        omega = _step_towards(self._current.omega, self._target.omega,
-                              self.limits.max_angular_accel_rad_s2 * dt)
+        limits = self.limits
+        assert limits.max_linear_decel_m_s2 is not None and limits.max_angular_decel_rad_s2 is not None
+        v = _ramp(self._current.v, self._target.v, limits.max_linear_accel_m_s2 * dt,
+                  limits.max_linear_decel_m_s2 * dt)
+        omega = _ramp(self._current.omega, self._target.omega, limits.max_angular_accel_rad_s2 * dt,
+                      limits.max_angular_decel_rad_s2 * dt)
         # v and ω ramp independently, so an intermediate twist can need more from a
         # motor than either end does: the motor limit is applied again (it only shrinks).
         scale = self.mapping.motor_scale_for(v, omega, self.limits.max_motor_turns_s)
