@@ -45,7 +45,7 @@ def test_emulated_axes_on_vcan0_heartbeat_stream_follow_commands_and_trip_their_
     frames = capture.stop()
     span_s = frames[-1].stamp - frames[0].stamp
     for node, setpoint in ((LEFT, left), (RIGHT, right)):
-        beats = [heartbeat.decode(f.data) for f in frames if f.node_id == node and f.cmd_id == HEARTBEAT]
+        beats = [heartbeat.decode(f.data, decode_choices=False) for f in frames if f.node_id == node and f.cmd_id == HEARTBEAT]
         estimates = [encoder.decode(f.data) for f in frames if f.node_id == node and f.cmd_id == ENCODER_ESTIMATES]
         # Every 100 ms and every 10 ms (the capture's own clock; UML is slow, so only the order of magnitude).
         assert len(beats) >= 0.5 * span_s / 0.1 and len(estimates) >= 0.3 * span_s / 0.01
