@@ -71,11 +71,11 @@ class Sensor:
             length = fx * abs(yaw_rate_rad_s) * settings.exposure_time_s
             if length >= 1.5:
                 image = cv2.blur(image, (int(round(length)), 1))
+        if settings.mono:  # a mono sensor saturates in grey, not channel by channel
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         ev = settings.exposure_ev if exposure_ev is None else exposure_ev
         if ev != 0.0:
             image = cv2.convertScaleAbs(image, alpha=2.0**ev)
-        if settings.mono:
-            image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         if self._noise is not None:
             if image.shape != self.shape:
                 raise ValueError(f"scene of shape {image.shape}, this sensor makes {self.shape}")

@@ -265,8 +265,11 @@ def test_motion_blur_smears_along_the_yaw_motion_only(scenario: Scenario, world:
     blurred = Simulation(without_noise(scenario, motion_blur=True, exposure_time_s=0.02), world=world)
     still = FrameState(0, 0, Pose2D(2.5, 0.0, math.pi), 0.0, 0.0, Pose2D(0, 0, 0), False)
     turning = FrameState(0, 0, still.robot, 0.0, 1.0, Pose2D(0, 0, 0), False)  # 525 px/s·0.02 s ≈ 10 px
-    sharp = cv2.cvtColor(blurred.render(still).image, cv2.COLOR_BGR2GRAY).astype(np.float32)
-    smeared = cv2.cvtColor(blurred.render(turning).image, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    def grey(image: np.ndarray) -> np.ndarray:
+        return (cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image).astype(np.float32)
+
+    sharp = grey(blurred.render(still).image)
+    smeared = grey(blurred.render(turning).image)
 
     def energy(image: np.ndarray, dx: int, dy: int) -> float:
         return float(np.abs(cv2.Sobel(image, cv2.CV_32F, dx, dy)).mean())

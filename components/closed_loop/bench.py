@@ -34,12 +34,21 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgspec
 import numpy as np
+
+from interfaces.messages import Header
 
 STAGES = ("camera", "matcher", "estimator", "controller", "motor_driver")
 # Each stage's point in a frame's trace; the first point is the frame's publication.
 POINTS = ("published", "image", "correspondences", "pose", "command", "can_send")
 PIPELINE_PROCESSES = ("sim", "camera", "matcher", "estimator", "controller", "motor_driver")
+
+
+class _ImageStamps(msgspec.Struct, tag="Image"):
+    """An Image's header alone: the rest of the message is skipped, not decoded."""
+
+    header: Header
 
 
 def percentile_ms(samples_ns: list[int], q: float) -> float | None:
@@ -138,7 +147,11 @@ class BenchOptions:
 
 
 class _Probe:
-    """The probe node: feeds a PipelineTrace from the topics of every stage."""
+    """The probe node: feeds a PipelineTrace from the topics of every stage.
+
+    Images are read for their header only (a 900 KB frame decoded in full by a
+    probe that cannot keep up would queue up in Zenoh and measure the probe).
+    """
 
     def __init__(self, robot_id: str, trace: PipelineTrace) -> None:
         from components.node import Node
@@ -149,7 +162,17 @@ class _Probe:
         self.node = Node("bench_probe", robot_id, install_signal_handlers=False)
         self.node.subscribe(keys.SIM_GROUND_TRUTH,
                             lambda m: trace.frame_published(m.header.stamp_ns, m.wall_stamp_ns))
-        self.node.subscribe(keys.CAMERA_IMAGE, self._arrival("image"))
+        image_stamps = msgspec.msgpack.Decoder(_ImageStamps)
+
+        def on_image(sample) -> None:  # noqa: ANN001 - zenoh.Sample
+            arrived = time.time_ns()
+            try:
+                stamps = image_stamps.decode(sample.payload.to_bytes())
+            except msgspec.DecodeError:
+                return
+            trace.reached("image", stamps.header.source_stamp_ns, arrived)
+
+        self._image_subscriber = self.node.session.declare_subscriber(keys.CAMERA_IMAGE.key(robot_id), on_image)
         self.node.subscribe(keys.MATCHER_CORRESPONDENCES, self._arrival("correspondences"))
         self.node.subscribe(keys.ESTIMATOR_POSE, self._on_pose)
         self.node.subscribe(keys.CONTROLLER_CMD_VEL, self._arrival("command"))
@@ -167,6 +190,7 @@ class _Probe:
             self.first_valid_pose.set()
 
     def close(self) -> None:
+        self._image_subscriber.undeclare()
         self.node.close()
 
 
