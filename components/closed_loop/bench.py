@@ -24,6 +24,7 @@ Frames dropped: frames rendered in the window that never reached a stage.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -242,7 +243,8 @@ def run_bench(options: BenchOptions, argv: list[str]) -> int:
     scenario = load_scenario(options.scenario)
     out = options.out if options.out is not None else Path(tempfile.mkdtemp(prefix="objservo-bench-pipeline-"))
     run_options = SimRunOptions(scenario=options.scenario, out=out)
-    prepared = prepare_run(run_options, transport)
+    with contextlib.redirect_stdout(sys.stderr):  # stdout is for the figures (one JSON object with --json)
+        prepared = prepare_run(run_options, transport)
     spec = load_launch(SIM_LAUNCH, prepared.variables)
     spec = LaunchSpec(spec.name, tuple(p for p in spec.processes if p.name in PIPELINE_PROCESSES), spec.variables)
 
