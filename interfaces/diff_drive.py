@@ -50,8 +50,11 @@ def arc_increment(distance: float, heading_change: float) -> Pose2D:
     Written with sin(h)/h and 2·sin²(h/2)/h, which have no cancellation for small
     turns, so straight lines and tiny turns are as exact as large ones.
     """
-    if heading_change == 0.0:
-        return Pose2D(distance, 0.0, 0.0)
+    if abs(heading_change) < 1e-9:
+        # Taylor: sin h/h = 1 − h²/6 and (1 − cos h)/h = h/2 to well below double precision here;
+        # also keeps a subnormal h (whose half is 0) from dividing by zero.
+        return Pose2D(distance * (1.0 - heading_change * heading_change / 6.0),
+                      distance * 0.5 * heading_change, heading_change)
     half = 0.5 * heading_change
     sin_ratio = math.sin(heading_change) / heading_change
     versine_ratio = math.sin(half) * math.sin(half) / half  # (1 − cos h)/h

@@ -73,7 +73,10 @@ class RelativePose(NamedTuple):
 
 
 def wrap_angle(angle: float) -> float:
-    """Wrap to [−π, π)."""
+    """Wrap to [−π, π). An angle already there is returned as it is (the modulo would round
+    small angles to multiples of 2π's last bit: 2e-9 became 2.00000017e-9)."""
+    if -math.pi <= angle < math.pi:
+        return angle
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 

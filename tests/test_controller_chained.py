@@ -120,3 +120,23 @@ def test_arc_is_exact_for_a_full_circle_and_a_straight_line() -> None:
     assert arc_increment(Command(2.0, 0.0), 1.5) == pytest.approx((3.0, 0.0, 0.0))
     tiny = arc_increment(Command(1.0, 1e-9), 1.0)  # the series branch
     assert (tiny.x, tiny.y) == pytest.approx((1.0, 0.5e-9), rel=1e-9, abs=1e-15)
+
+
+@pytest.mark.parametrize("heading", [5e-324, -5e-324, 1e-310, 1e-12, -1e-10, 2e-9])
+def test_arc_increment_of_a_tiny_or_subnormal_turn_is_the_straight_line_limit(heading: float) -> None:
+    from interfaces.diff_drive import arc_increment
+
+    step = arc_increment(0.3, heading)
+    assert step.x == pytest.approx(0.3, rel=1e-15)
+    assert step.y == pytest.approx(0.15 * heading, rel=1e-6, abs=1e-300)
+    assert step.yaw == heading
+
+
+def test_wrap_angle_keeps_angles_in_range_exactly_and_wraps_the_rest_into_minus_pi_to_pi() -> None:
+    from interfaces.frames import wrap_angle
+
+    for angle in (0.0, 2e-9, -1e-300, 3.0, -math.pi):
+        assert wrap_angle(angle) == angle
+    assert wrap_angle(math.pi) == pytest.approx(-math.pi)
+    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+    assert wrap_angle(-7.0) == pytest.approx(-7.0 + 2 * math.pi)

@@ -121,8 +121,10 @@ def test_parked_restarts_when_the_object_moves_and_not_for_less() -> None:
         pose = integrate_unicycle(pose, controller.step(relative_camera_pose(pose, goal), RATE_30HZ), RATE_30HZ)
     assert controller.mode is ControllerMode.PARKED
     goal_xy = params.thresholds.goal_xy
-    # Nudged by less than the restart tolerance (2× the goal tolerance): stays parked.
-    nudged = Pose2D(goal.x + 1.5 * goal_xy, goal.y, goal.yaw)
+    # Nudged by less than the restart tolerance (2× the goal tolerance) less what it parked
+    # within (the zero threshold): stays parked.
+    zero_xy = params.thresholds.zero_xy
+    nudged = Pose2D(goal.x + 0.95 * (2.0 * goal_xy - zero_xy), goal.y, goal.yaw)
     for _ in range(60):
         assert controller.step(relative_camera_pose(pose, nudged), RATE_30HZ) == (0.0, 0.0)
     assert controller.mode is ControllerMode.PARKED

@@ -36,9 +36,15 @@ the paper in these ways, each for the reason given:
    √(2·½a_max·|z|) so the acceleration limit can always stop it in time.  In the
    final rotation v = 0 exactly (the paper's v = u1 + z1 u0 is 0 only when z1 =
    z2 = 0 exactly); on the line ω = 0 exactly (the paper's u0 = −κ0 z0 with z0 = 0).
-5. Goal tolerance and stop.  Within goal_xy (x-y) and goal_theta (heading) the
-   command is zero and the mode is PARKED; it restarts only when the error
-   exceeds restart_factor (2) times the tolerance (the object moved).  Default
+5. Goal tolerance and stop.  Within zero_xy and zero_theta the command is zero
+   and the mode is PARKED; it restarts only when the error exceeds
+   restart_factor (2) times the goal tolerance goal_xy / goal_theta (the object
+   moved).  The terminal branches (final rotation, straight drive on the
+   line) close at most 1/settle_periods (4) of the remaining error per period
+   instead of all of it: with a camera-to-wheel delay of 2–3 periods the
+   one-period step overshot, and the robot toggled between parked and
+   rotating several times before it settled (6 times in a simulation with a
+   3-period delay, 2 with the cap).  Default
    tolerances are twice the zero thresholds.  The paper's law never stops; it
    converges.
 6. Limits.  |v| ≤ v_max and |ω| ≤ omega_max by one common factor (the path's
@@ -150,6 +156,7 @@ class PracticalParameters:
     min_gate_xy: float = 0.02
     min_gate_theta: float = math.radians(1.0)
     braking_fraction: float = 0.5
+    settle_periods: float = 4.0
     backoff: bool = True
     backoff_enter_ratio: float = 1.0
     backoff_exit_ratio: float = 0.4
@@ -305,18 +312,22 @@ class PracticalController:
             position <= p.restart_factor * t.goal_xy and abs(z0) <= p.restart_factor * t.goal_theta
         ):
             return STOP
-        if position <= t.goal_xy and abs(z0) <= t.goal_theta:
+        # Parked once within the zero thresholds: the terminal branches settle over a few periods
+        # (settle_periods), so stopping at the goal tolerance would park at its edge.
+        if position <= t.zero_xy and abs(z0) <= t.zero_theta:
             return self._enter(PracticalPhase.PARKED, STOP)
 
         if position <= t.zero_xy or (phase is PracticalPhase.FINAL_ROTATION and position <= t.goal_xy):
-            cap = min(p.omega_max, math.sqrt(2.0 * p.braking_fraction * p.alpha_max * abs(z0)))
+            cap = min(p.omega_max, math.sqrt(2.0 * p.braking_fraction * p.alpha_max * abs(z0)),
+                      abs(z0) / (p.settle_periods * dt))
             u0 = finite_time_rate(z0, dt, cap)
             return self._enter(PracticalPhase.FINAL_ROTATION, Command(0.0, -u0))
 
         on_line = abs(z0) <= t.zero_theta and abs(z1) <= t.zero_xy
         stays_on_line = phase is PracticalPhase.ON_LINE and abs(z0) <= t.goal_theta and abs(z1) <= t.goal_xy
         if on_line or stays_on_line:
-            cap = min(p.v_max, math.sqrt(2.0 * p.braking_fraction * p.accel_max * abs(z2)))
+            cap = min(p.v_max, math.sqrt(2.0 * p.braking_fraction * p.accel_max * abs(z2)),
+                      abs(z2) / (p.settle_periods * dt))
             u1 = finite_time_rate(z2, dt, cap)
             return self._enter(PracticalPhase.ON_LINE, Command(u1, 0.0))
 
