@@ -71,6 +71,7 @@ class RunScore:
     _latency_seen: set[int] = field(default_factory=set)
     _truth_by_stamp: dict[int, tuple[float, float, float]] = field(default_factory=dict)
     estimate_errors: list[tuple[float, float]] = field(default_factory=list)  # (position [m], heading [rad])
+    worst_estimates: list[dict[str, float]] = field(default_factory=list)  # the largest few, for diagnosis
 
     def add_truth(self, truth: GroundTruth) -> None:
         stamp = truth.header.stamp_ns
@@ -98,8 +99,24 @@ class RunScore:
         truth = self._truth_by_stamp.get(pose.header.source_stamp_ns)
         if pose.valid and truth is not None:
             theta, t_x, t_y = truth
-            self.estimate_errors.append((math.hypot(pose.t_x - t_x, pose.t_y - t_y),
-                                         abs(math.remainder(pose.theta - theta, math.tau))))
+            position, heading = (math.hypot(pose.t_x - t_x, pose.t_y - t_y),
+                                 abs(math.remainder(pose.theta - theta, math.tau)))
+            self.estimate_errors.append((position, heading))
+            self._note_if_worst(pose, position, heading, math.hypot(t_x, t_y))
+
+    def _note_if_worst(self, pose: RelativePoseEstimate, position: float, heading: float, distance: float) -> None:
+        if len(self.worst_estimates) >= 5 and position <= self.worst_estimates[-1]["position_mm"] * 1e-3:
+            return
+        t_s = 0.0 if self._t0_ns is None else (pose.header.source_stamp_ns - self._t0_ns) * 1e-9
+        self.worst_estimates.append({"t_s": round(t_s, 3), "position_mm": position * 1e3,
+                                     "heading_deg": math.degrees(heading), "distance_to_goal_m": distance,
+                                     "inliers": pose.inliers, "matches": pose.matches,
+                                     "rms_reprojection_px": pose.rms_reprojection_px,
+                                     # the estimator's own 1σ: does its covariance know?
+                                     "sigma_theta_deg": math.degrees(math.sqrt(max(pose.covariance[0], 0.0))),
+                                     "sigma_xy_mm": 1e3 * math.sqrt(max(pose.covariance[4] + pose.covariance[8], 0.0))})
+        self.worst_estimates.sort(key=lambda worst: -worst["position_mm"])
+        del self.worst_estimates[5:]
 
     def estimate_error_summary(self) -> dict[str, float | int | None]:
         """p50 / p99 / max of the valid poses' errors against the truth of their frames [mm, °]."""
@@ -114,7 +131,8 @@ class RunScore:
                 "position_mm_max": float(position_mm.max()),
                 "heading_deg_p50": float(np.percentile(heading_deg, 50)),
                 "heading_deg_p99": float(np.percentile(heading_deg, 99)),
-                "heading_deg_max": float(heading_deg.max())}
+                "heading_deg_max": float(heading_deg.max()),
+                "worst": self.worst_estimates}
 
     def add_wheel_command(self, command: WheelCommand) -> None:
         """The first CAN send derived from each camera frame gives that frame's latency."""
