@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from components.controller.base import Command, PoseUncertainty
+from components.controller.base import Command
 from components.controller.loop import ControlLoop, LoopTiming, PoseSample
 from components.controller.practical import PracticalController
 from interfaces.frames import RelativePose
@@ -20,7 +20,6 @@ class RecordingLaw:
 
     def __init__(self) -> None:
         self.calls: list[tuple[RelativePose, float]] = []
-        self.uncertainties: list[PoseUncertainty | None] = []
         self.resets = 0
 
     @property
@@ -30,9 +29,8 @@ class RecordingLaw:
     def reset(self) -> None:
         self.resets += 1
 
-    def step(self, pose: RelativePose, dt: float, uncertainty: PoseUncertainty | None = None) -> Command:
+    def step(self, pose: RelativePose, dt: float) -> Command:
         self.calls.append((pose, dt))
-        self.uncertainties.append(uncertainty)
         return Command(0.2, 0.1)
 
 
@@ -98,12 +96,3 @@ def test_practical_law_in_the_loop_parks_a_pose_that_converges() -> None:
         t += 1 / 30
     assert decision.mode is ControllerMode.PARKED
     assert math.hypot(pose.t_x, pose.t_y) < 0.005 and abs(math.degrees(pose.theta)) < 0.3
-
-
-def test_the_estimators_uncertainty_reaches_the_law() -> None:
-    law = RecordingLaw()
-    loop = ControlLoop(law)
-    sigma = PoseUncertainty(0.004, 0.001)
-    loop.on_pose(PoseSample(RelativePose(0.1, 1.0, 0.2), True, 5 * MS, 0.0, uncertainty=sigma))
-    loop.tick(0.0)
-    assert law.uncertainties == [sigma]

@@ -266,35 +266,3 @@ def test_robot_seen_from_goal_is_the_inverse_of_the_relative_pose() -> None:
     robot = goal.compose(Pose2D(-0.7, 0.2, 0.1))  # 0.7 m behind, 0.2 m to the goal's left
     behind, sideways = robot_seen_from_goal(relative_camera_pose(robot, goal))
     assert behind == pytest.approx(0.7) and sideways == pytest.approx(0.2)
-
-
-# --- deviation 1 with the estimator's own uncertainty -----------------------------------------
-
-
-def test_an_uncertain_far_off_pose_barely_moves_the_estimate_and_a_certain_one_resets_it() -> None:
-    from components.controller.base import PoseUncertainty
-
-    settled = RelativePose(0.0, 0.5, 0.0)
-    outlier = RelativePose(math.radians(4.0), 0.62, 0.02)  # 12 cm and 4° off, as from 36 points at the edge
-    uncertain = PoseUncertainty(sigma_xy=0.042, sigma_theta=math.radians(1.5))
-    for uncertainty, resets in ((uncertain, False), (PoseUncertainty(0.002, math.radians(0.05)), True), (None, True)):
-        controller = PracticalController(PracticalParameters(v_max=1e-9, omega_max=1e-9))  # ~no motion
-        controller.step(settled, RATE_30HZ)
-        controller.step(outlier, RATE_30HZ, uncertainty)
-        estimate = controller.estimate
-        assert estimate is not None
-        if resets:
-            assert estimate == outlier
-        else:
-            # gain 0.1·(2 mm / 42 mm)² ≈ 2e-4: a fraction of a millimetre, not 12 cm
-            assert abs(estimate.t_x - 0.5) < 1e-3 and abs(estimate.theta) < math.radians(0.05)
-
-
-def test_the_uncertainty_comes_from_the_estimators_covariance() -> None:
-    from components.controller.base import PoseUncertainty
-
-    covariance = [1e-4, 0.0, 0.0, 0.0, 9e-6, 0.0, 0.0, 0.0, 16e-6]
-    uncertainty = PoseUncertainty.from_covariance(covariance)
-    assert uncertainty == pytest.approx((0.005, 0.01))
-    assert PoseUncertainty.from_covariance([0.0] * 9) is None  # an estimator that gave none
-    assert PoseUncertainty.from_covariance([float("nan")] * 9) is None

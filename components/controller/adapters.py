@@ -7,15 +7,7 @@ from collections.abc import Callable
 
 from interfaces.frames import RelativePose
 
-from .base import (
-    Command,
-    ControllerMode,
-    PoseUncertainty,
-    VelocityLimits,
-    limit_velocity,
-    validate_dt,
-    validate_pose,
-)
+from .base import Command, ControllerMode, VelocityLimits, limit_velocity, validate_dt, validate_pose
 from .chained import ChainedInput, ChainedState, chained_state_from_pose, command_from_chained_input
 from .marchand_alamir import ReconstructionParameters, reconstruction_control, reconstruction_in_gamma
 from .paper import PaperBranch, PaperParameters, paper_control_detailed
@@ -47,7 +39,7 @@ class ChainedLawController:
         self._mode = ControllerMode.IDLE
         self.detail = ""
 
-    def step(self, pose: RelativePose, dt: float, uncertainty: PoseUncertainty | None = None) -> Command:
+    def step(self, pose: RelativePose, dt: float) -> Command:
         validate_dt(dt)
         state = chained_state_from_pose(validate_pose(pose))
         control, self._mode, self.detail = self._law(state)

@@ -48,30 +48,11 @@ class Command(NamedTuple):
 STOP = Command(0.0, 0.0)
 
 
-class PoseUncertainty(NamedTuple):
-    """The estimator's own 1σ for one pose: position |(t_x, t_y)| [m] and heading θ [rad]."""
-
-    sigma_xy: float
-    sigma_theta: float
-
-    @classmethod
-    def from_covariance(cls, covariance: "list[float] | tuple[float, ...]") -> "PoseUncertainty | None":
-        """From RelativePoseEstimate.covariance (3×3 row-major over θ, t_x, t_y); None when it says nothing."""
-        if len(covariance) != 9:
-            return None
-        var_theta, var_xy = covariance[0], covariance[4] + covariance[8]
-        if not (math.isfinite(var_theta) and math.isfinite(var_xy)) or var_theta <= 0.0 or var_xy <= 0.0:
-            return None
-        return cls(math.sqrt(var_xy), math.sqrt(var_theta))
-
-
 class Controller(Protocol):
     """A parking controller as the pipeline drives it: one relative pose in, one command out.
 
     `step` takes the relative pose of the current camera with respect to the goal
-    camera (interfaces/frames.py, P = R(θ)P* + T), the control period dt [s] and,
-    when the estimator gave one, the pose's uncertainty (laws without a filter
-    ignore it).
+    camera (interfaces/frames.py, P = R(θ)P* + T) and the control period dt [s].
     """
 
     name: str
@@ -79,7 +60,7 @@ class Controller(Protocol):
     @property
     def mode(self) -> ControllerMode: ...
 
-    def step(self, pose: RelativePose, dt: float, uncertainty: PoseUncertainty | None = None) -> Command: ...
+    def step(self, pose: RelativePose, dt: float) -> Command: ...
 
     def reset(self) -> None: ...
 

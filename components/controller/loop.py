@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from components.controller.base import STOP, Command, Controller, ControllerInputError, PoseUncertainty
+from components.controller.base import STOP, Command, Controller, ControllerInputError
 from interfaces.frames import RelativePose
 from interfaces.messages import ControllerMode
 
@@ -40,7 +40,6 @@ class PoseSample:
     camera_stamp_ns: int  # the camera frame it derives from
     received_s: float  # caller's monotonic clock when it arrived
     detail: str = ""
-    uncertainty: PoseUncertainty | None = None  # the estimator's σ, when it gave one
 
 
 @dataclass(frozen=True)
@@ -103,7 +102,7 @@ class ControlLoop:
             dt = (sample.camera_stamp_ns - self._used_stamp) * 1e-9
             dt = min(max(dt, self.timing.min_dt_s), self.timing.max_dt_s)
         try:
-            command = self.law.step(sample.pose, dt, sample.uncertainty)
+            command = self.law.step(sample.pose, dt)
         except ControllerInputError as error:
             return self._hold_still(ControllerMode.LOST, f"pose rejected by the law: {error}",
                                     sample.camera_stamp_ns)

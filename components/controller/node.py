@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 
 from components.config import ConfigError, load_toml_config
-from components.controller.base import PoseUncertainty
 from components.controller.chained import chained_state_from_pose
 from components.controller.config import ControllerConfig, build_law, check
 from components.controller.loop import ControlLoop, LoopTiming, PoseSample
@@ -48,8 +47,7 @@ def run_controller(config_path: Path, settings: ZenohSettings) -> int:
                 if estimate.valid:
                     last_pose = pose
                 loop.on_pose(PoseSample(pose, estimate.valid, estimate.header.source_stamp_ns,
-                                        time.monotonic(), estimate.status,
-                                        PoseUncertainty.from_covariance(estimate.covariance)))
+                                        time.monotonic(), estimate.status))
             pose_arrived.set()  # decide now, not at the next tick: a tick's wait is pure latency
 
         node.subscribe(ESTIMATOR_POSE, on_pose)

@@ -34,7 +34,7 @@ from typing import NamedTuple
 
 from interfaces.frames import RelativePose, wrap_angle
 
-from .base import STOP, Command, ControllerMode, PoseUncertainty, validate_dt, validate_pose
+from .base import STOP, Command, ControllerMode, validate_dt, validate_pose
 
 __all__ = [
     "EgoPolar",
@@ -133,7 +133,7 @@ class NavDockingController:
     def reset(self) -> None:
         self._docked = False
 
-    def step(self, pose: RelativePose, dt: float, uncertainty: PoseUncertainty | None = None) -> Command:
+    def step(self, pose: RelativePose, dt: float) -> Command:
         pose = validate_pose(pose)
         validate_dt(dt)
         if self._docked or math.hypot(pose.t_x, pose.t_y) < self.params.docking_threshold:

@@ -13,10 +13,6 @@ the paper in these ways, each for the reason given:
    noise is σ·√(K/(2−K)), 0.23σ at K = 0.1, without lag for motion the model
    predicts.  An innovation beyond a gate (8σ, at least 2 cm / 1°) resets the
    estimate to the measurement (the object was pushed; the model was wrong).
-   When the estimator gives the pose's own σ (its covariance), a pose less
-   certain than the configured noise has its gain scaled by (σ_nominal/σ)²
-   and the gate widened to 8σ: poses from a few points at the image edge,
-   σ of centimetres, no longer reset the estimate.
    The paper feeds the raw estimate to the law.
 2. Noise-aware zeros.  Every "= 0" of Algorithm 1 becomes "within zero_xy /
    zero_theta", 3σ of the filtered estimate (at least 0.1 mm / 0.005°):
@@ -92,7 +88,6 @@ from .base import (
     STOP,
     Command,
     ControllerMode,
-    PoseUncertainty,
     VelocityLimits,
     limit_acceleration,
     limit_velocity,
@@ -213,14 +208,6 @@ class PracticalParameters:
         return VelocityLimits(self.v_max, self.omega_max)
 
 
-def _weight(nominal: float, actual: float) -> float:
-    """(nominal / actual)²: the information of a measurement relative to a nominal one (1 when
-    no nominal noise is configured, or the measurement is no worse)."""
-    if nominal <= 0.0 or actual <= nominal:
-        return 1.0
-    return (nominal / actual) ** 2
-
-
 def robot_seen_from_goal(pose: RelativePose) -> tuple[float, float]:
     """(distance behind the goal along its optical axis, distance to its side) [m] of the current
     camera, in the goal camera's frame (behind > 0: the object is farther ahead than the goal)."""
@@ -283,14 +270,14 @@ class PracticalController:
 
     # --- the loop ----------------------------------------------------------------------
 
-    def step(self, pose: RelativePose, dt: float, uncertainty: PoseUncertainty | None = None) -> Command:
+    def step(self, pose: RelativePose, dt: float) -> Command:
         pose = validate_pose(pose)
         dt = validate_dt(dt)
         if self._strict is not None:
             command = self._strict.step(pose, dt)
             self.detail = self._strict.detail
             return command
-        self._estimate = self._filtered(pose, dt, uncertainty)
+        self._estimate = self._filtered(pose, dt)
         desired = self._backing_off(self._estimate, dt)
         if desired is None:
             desired = self._desired_command(chained_state_from_pose(self._estimate), dt)
@@ -299,29 +286,20 @@ class PracticalController:
         self._previous = command
         return command
 
-    def _filtered(self, pose: RelativePose, dt: float, uncertainty: PoseUncertainty | None) -> RelativePose:
+    def _filtered(self, pose: RelativePose, dt: float) -> RelativePose:
         if self._estimate is None:
             return pose
         p = self.params
         predicted = predict_relative_pose(self._estimate, self._previous, dt)
         d_theta = wrap_angle(pose.theta - predicted.theta)
         d_x, d_y = pose.t_x - predicted.t_x, pose.t_y - predicted.t_y
-        d_xy = math.hypot(d_x, d_y)
         gate_xy = max(p.min_gate_xy, p.gate_sigmas * p.noise_xy)
         gate_theta = max(p.min_gate_theta, p.gate_sigmas * p.noise_theta)
-        # A measurement less certain than the configured noise counts for less, and its own σ
-        # widens the gate: a pose from a few points at the image edge (σ of centimetres) is
-        # neither a jump of the object nor a reason to lurch (deviation 1).
-        sigma_xy = max(p.noise_xy, uncertainty.sigma_xy) if uncertainty else p.noise_xy
-        sigma_theta = max(p.noise_theta, uncertainty.sigma_theta) if uncertainty else p.noise_theta
-        jumped_xy = d_xy > max(gate_xy, p.gate_sigmas * sigma_xy)
-        jumped_theta = abs(d_theta) > max(gate_theta, p.gate_sigmas * sigma_theta)
-        if jumped_xy or jumped_theta:
+        if abs(d_theta) > gate_theta or math.hypot(d_x, d_y) > gate_xy:
             return pose
-        k_xy = p.filter_gain * _weight(p.noise_xy, sigma_xy)
-        k_theta = p.filter_gain * _weight(p.noise_theta, sigma_theta)
+        k = p.filter_gain
         return RelativePose(
-            wrap_angle(predicted.theta + k_theta * d_theta), predicted.t_x + k_xy * d_x, predicted.t_y + k_xy * d_y
+            wrap_angle(predicted.theta + k * d_theta), predicted.t_x + k * d_x, predicted.t_y + k * d_y
         )
 
     def _desired_command(self, state: ChainedState, dt: float) -> Command:
