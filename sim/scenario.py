@@ -13,12 +13,13 @@ Angles are degrees in files (`yaw_deg`) and radians everywhere else (`.pose()`).
 from __future__ import annotations
 
 import math
-import re
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import msgspec
+
+from components.config import decode_config
 
 from interfaces.frames import Pose2D
 from interfaces.messages import Finite
@@ -266,26 +267,12 @@ def _read_toml(path: Path) -> dict[str, Any]:
         raise ScenarioError(f"{path.name}: not valid TOML: {error}") from None
 
 
-_AT = re.compile(r"^(?P<problem>.*?)(?: - at `\$(?P<path>[^`]*)`)?$", re.DOTALL)
-
-
-def _explain(error: msgspec.ValidationError) -> str:
-    """'camera.noise_sigma: Expected ...' from msgspec's 'Expected ... - at `$.camera.noise_sigma`'."""
-    match = _AT.match(str(error))
-    assert match is not None  # the pattern matches any string
-    key = (match["path"] or "").lstrip(".")
-    return f"{key}: {match['problem']}" if key else match["problem"]
-
-
 def scenario_from_tables(tables: dict[str, Any], *, source: str = "<scenario>",
                          defaults: dict[str, Any] | None = None) -> Scenario:
     """Validate a parsed scenario (its tables laid over the defaults)."""
     base = _read_toml(DEFAULTS_PATH) if defaults is None else defaults
     merged = merge_tables(base, tables)
-    try:
-        return msgspec.convert(merged, Scenario)
-    except msgspec.ValidationError as error:
-        raise ScenarioError(f"{source}: {_explain(error)}") from None
+    return decode_config(merged, Scenario, source=source, error=ScenarioError)
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:

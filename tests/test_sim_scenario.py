@@ -82,7 +82,7 @@ def test_object_hidden_for_two_seconds() -> None:
 
 
 @pytest.mark.parametrize(("tables", "key"), [
-    ({"camera": {"nosie_sigma": 1.0}}, "camera: Object contains unknown field `nosie_sigma`"),
+    ({"camera": {"nosie_sigma": 1.0}}, "camera.nosie_sigma: unknown key (a typo?)"),
     ({"camera": {"noise_sigma": -1.0}}, "camera.noise_sigma"),
     ({"camera": {"fx": "wide"}}, "camera.fx"),
     ({"camera": {"mount": {"height_m": 0.0}}}, "camera.mount.height_m"),
