@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import struct
 import zipfile
 from pathlib import Path
 
@@ -98,6 +99,15 @@ def test_truncated_and_bit_flipped_files_are_refused(model: ReferenceModel, tmp_
     bad.write_bytes(bytes(flipped))
     with pytest.raises(ModelFormatError):
         load_model(bad)
+    # Anywhere in the compressed data: a bad CRC, or a deflate stream zlib itself rejects.
+    name_length, extra_length = struct.unpack_from("<HH", data, info.header_offset + 26)  # the local header's own
+    start = info.header_offset + 30 + name_length + extra_length
+    for position in range(start, start + info.compress_size, max(1, info.compress_size // 64)):
+        flipped = bytearray(data)
+        flipped[position] ^= 0xFF
+        bad.write_bytes(bytes(flipped))
+        with pytest.raises(ModelFormatError):
+            load_model(bad)
 
 
 def test_version_and_format_are_checked(model: ReferenceModel, tmp_path: Path) -> None:

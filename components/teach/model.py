@@ -41,6 +41,7 @@ import os
 import re
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -225,7 +226,7 @@ def load_model(path: str | os.PathLike[str]) -> ReferenceModel:
             arrays = {name: archive[name] for name in _ARRAYS}
     except ModelFormatError:
         raise
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as error:
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as error:
         raise ModelFormatError(f"{path}: unreadable or corrupt model file ({error})") from None
     try:
         metadata = json.loads(np.asarray(raw, dtype=np.uint8).tobytes().decode("utf-8"))
