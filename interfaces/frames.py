@@ -112,9 +112,20 @@ def relative_camera_pose(current_camera: Pose2D, goal_camera: Pose2D) -> Relativ
     )
 
 
+def goal_in_current_camera(pose: RelativePose) -> Pose2D:
+    """The goal camera as a planar pose in the current camera's frame (x forward, y left, yaw
+    counter-clockwise): (t_x, −t_y, −θ), the camera's y pointing right."""
+    return Pose2D(pose.t_x, -pose.t_y, -pose.theta)
+
+
+def relative_pose_from_goal_in_current(goal_in_current: Pose2D) -> RelativePose:
+    """Inverse of `goal_in_current_camera`."""
+    return RelativePose(theta=wrap_angle(-goal_in_current.yaw), t_x=goal_in_current.x, t_y=-goal_in_current.y)
+
+
 def goal_camera_from_relative(current_camera: Pose2D, pose: RelativePose) -> Pose2D:
     """Inverse of `relative_camera_pose`: where the goal camera is, given the current camera."""
-    return current_camera.compose(Pose2D(pose.t_x, -pose.t_y, -pose.theta))
+    return current_camera.compose(goal_in_current_camera(pose))
 
 
 def rotation_about_camera_z(theta: float) -> FloatArray:

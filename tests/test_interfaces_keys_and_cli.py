@@ -115,3 +115,13 @@ def test_diff_drive_kinematics_round_trip_and_exact_circle() -> None:
     assert (pose.x, pose.y, pose.yaw) == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
     with pytest.raises(ValueError, match="wheel_radius_m"):
         DiffDriveGeometry(wheel_radius_m=0.0, track_width_m=0.4)
+
+
+def test_goal_in_current_camera_and_back_are_inverse_and_agree_with_world_poses() -> None:
+    from interfaces.frames import goal_in_current_camera, relative_pose_from_goal_in_current
+
+    current, goal = Pose2D(1.0, 2.0, 0.4), Pose2D(2.5, 1.2, -0.3)
+    relative = relative_camera_pose(current, goal)
+    seen = goal_in_current_camera(relative)
+    assert seen == pytest.approx(goal.relative_to(current))  # y left, yaw counter-clockwise
+    assert relative_pose_from_goal_in_current(seen) == pytest.approx(relative)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 
 from interfaces import diff_drive
-from interfaces.frames import Pose2D, RelativePose, wrap_angle
+from interfaces.frames import Pose2D, RelativePose, goal_in_current_camera, relative_pose_from_goal_in_current
 
 from .base import Command
 
@@ -30,9 +30,8 @@ def integrate_unicycle(pose: Pose2D, command: Command, dt: float) -> Pose2D:
 def predict_relative_pose(pose: RelativePose, command: Command, dt: float) -> RelativePose:
     """The relative pose after the robot holds `command` for dt, the goal camera standing still.
 
-    The goal seen from the current camera is Pose2D(t_x, −t_y, −θ) (frames.py);
+    The goal seen from the current camera is `goal_in_current_camera(pose)` (frames.py);
     after the body moves by the arc Δ it is Δ⁻¹ ⊕ that.
     """
-    goal_in_current = Pose2D(pose.t_x, -pose.t_y, -pose.theta)
-    moved = arc_increment(command, dt).inverse().compose(goal_in_current)
-    return RelativePose(theta=wrap_angle(-moved.yaw), t_x=moved.x, t_y=-moved.y)
+    moved = arc_increment(command, dt).inverse().compose(goal_in_current_camera(pose))
+    return relative_pose_from_goal_in_current(moved)

@@ -81,7 +81,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import NamedTuple
 
-from interfaces.frames import Pose2D, RelativePose, wrap_angle
+from interfaces.frames import RelativePose, goal_in_current_camera, wrap_angle
 
 from .adapters import strict_paper_controller
 from .base import (
@@ -211,7 +211,7 @@ class PracticalParameters:
 def robot_seen_from_goal(pose: RelativePose) -> tuple[float, float]:
     """(distance behind the goal along its optical axis, distance to its side) [m] of the current
     camera, in the goal camera's frame (behind > 0: the object is farther ahead than the goal)."""
-    current_in_goal = Pose2D(pose.t_x, -pose.t_y, -pose.theta).inverse()
+    current_in_goal = goal_in_current_camera(pose).inverse()
     return -current_in_goal.x, current_in_goal.y
 
 
