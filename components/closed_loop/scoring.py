@@ -67,9 +67,9 @@ class RunScore:
     poses: int = 0
     latencies_ms: list[float] = field(default_factory=list)
     _t0_ns: int | None = None
-    _frame_wall_ns: dict[int, int] = field(default_factory=dict)
+    # The recent frames by stamp: what a later pose or wheel command derived from them is scored against.
+    _recent_frames: dict[int, GroundTruth] = field(default_factory=dict)
     _latency_seen: set[int] = field(default_factory=set)
-    _truth_by_stamp: dict[int, tuple[float, float, float]] = field(default_factory=dict)
     estimate_errors: list[tuple[float, float]] = field(default_factory=list)  # (position [m], heading [rad])
     worst_estimates: list[dict[str, float]] = field(default_factory=list)  # the largest few, for diagnosis
 
@@ -77,15 +77,10 @@ class RunScore:
         stamp = truth.header.stamp_ns
         if self._t0_ns is None:
             self._t0_ns = stamp
-        if truth.wall_stamp_ns:
-            self._frame_wall_ns[stamp] = truth.wall_stamp_ns
-            if len(self._frame_wall_ns) > 4096:  # a command derives from a recent frame
-                for old in sorted(self._frame_wall_ns)[:1024]:
-                    del self._frame_wall_ns[old]
-        self._truth_by_stamp[stamp] = (truth.theta, truth.t_x, truth.t_y)
-        if len(self._truth_by_stamp) > 4096:  # a pose derives from a recent frame
-            for old in sorted(self._truth_by_stamp)[:1024]:
-                del self._truth_by_stamp[old]
+        self._recent_frames[stamp] = truth
+        if len(self._recent_frames) > 4096:  # a pose or a command derives from a recent frame
+            for old in sorted(self._recent_frames)[:1024]:
+                del self._recent_frames[old]
         self.samples.append(TrajectorySample(
             t_s=(stamp - self._t0_ns) * 1e-9, x=truth.robot.x, y=truth.robot.y, yaw=truth.robot.yaw,
             object_x=truth.object.x, object_y=truth.object.y, object_yaw=truth.object.yaw,
@@ -96,13 +91,12 @@ class RunScore:
     def add_pose(self, pose: RelativePoseEstimate) -> None:
         self.poses += 1
         self.valid_poses += int(pose.valid)
-        truth = self._truth_by_stamp.get(pose.header.source_stamp_ns)
+        truth = self._recent_frames.get(pose.header.source_stamp_ns)
         if pose.valid and truth is not None:
-            theta, t_x, t_y = truth
-            position, heading = (math.hypot(pose.t_x - t_x, pose.t_y - t_y),
-                                 abs(math.remainder(pose.theta - theta, math.tau)))
+            position, heading = (math.hypot(pose.t_x - truth.t_x, pose.t_y - truth.t_y),
+                                 abs(math.remainder(pose.theta - truth.theta, math.tau)))
             self.estimate_errors.append((position, heading))
-            self._note_if_worst(pose, position, heading, math.hypot(t_x, t_y))
+            self._note_if_worst(pose, position, heading, math.hypot(truth.t_x, truth.t_y))
 
     def _note_if_worst(self, pose: RelativePoseEstimate, position: float, heading: float, distance: float) -> None:
         if len(self.worst_estimates) >= 5 and position <= self.worst_estimates[-1]["position_mm"] * 1e-3:
@@ -139,11 +133,11 @@ class RunScore:
         source = command.header.source_stamp_ns
         if source == 0 or source in self._latency_seen:
             return
-        published = self._frame_wall_ns.get(source)
-        if published is None:
+        frame = self._recent_frames.get(source)
+        if frame is None or not frame.wall_stamp_ns:
             return
         self._latency_seen.add(source)
-        self.latencies_ms.append((command.header.stamp_ns - published) * 1e-6)
+        self.latencies_ms.append((command.header.stamp_ns - frame.wall_stamp_ns) * 1e-6)
 
     @property
     def sim_time_s(self) -> float:
@@ -186,36 +180,36 @@ class RunScore:
         xy = np.array([(s.x, s.y) for s in self.samples])
         return float(np.sum(np.hypot(*np.diff(xy, axis=0).T)))
 
+    def _losses(self) -> list[int]:
+        """Indices of the samples at which the object disappeared (visible before, hidden now)."""
+        return [i for i in range(1, len(self.samples)) if self.samples[i - 1].visible and not self.samples[i].visible]
+
+    @staticmethod
+    def _rates(a: TrajectorySample, b: TrajectorySample) -> tuple[float, float]:
+        """(speed [m/s], turn rate [rad/s]) between two samples (inf when no time passed)."""
+        dt = b.t_s - a.t_s
+        if dt <= 0:
+            return math.inf, math.inf
+        return math.hypot(b.x - a.x, b.y - a.y) / dt, abs(math.remainder(b.yaw - a.yaw, math.tau)) / dt
+
     def speeds_at_loss_m_s(self) -> list[float]:
         """For each hidden window: the robot's speed as the object disappeared (what it had to brake from)."""
-        speeds = []
-        for a, b in zip(self.samples, self.samples[1:]):
-            if a.visible and not b.visible and b.t_s > a.t_s:
-                speeds.append(math.hypot(b.x - a.x, b.y - a.y) / (b.t_s - a.t_s))
-        return speeds
+        return [self._rates(self.samples[i - 1], self.samples[i])[0] for i in self._losses()]
 
     def stop_delays_after_loss_s(self) -> list[float | None]:
-        """For each hidden window: time from the loss to the robot's speed below stopped_speed."""
+        """For each hidden window: time from the loss until no wheel moves faster than stopped_speed."""
         delays: list[float | None] = []
-        index = 1
-        n = len(self.samples)
-        while index < n:
-            if self.samples[index - 1].visible and not self.samples[index].visible:
-                lost_at = self.samples[index].t_s
-                delay: float | None = None
-                j = index
-                while j + 1 < n and not self.samples[j].visible:
-                    a, b = self.samples[j], self.samples[j + 1]
-                    dt = b.t_s - a.t_s
-                    speed = math.hypot(b.x - a.x, b.y - a.y) / dt if dt > 0 else math.inf
-                    turn = abs(math.remainder(b.yaw - a.yaw, math.tau)) / dt if dt > 0 else math.inf
-                    if speed + turn * self.wheel_offset_m < self.stopped_speed_m_s:
-                        delay = a.t_s - lost_at
-                        break
-                    j += 1
-                delays.append(delay)
-                index = j
-            index += 1
+        for lost in self._losses():
+            delay: float | None = None
+            j = lost
+            while j + 1 < len(self.samples) and not self.samples[j].visible:
+                a, b = self.samples[j], self.samples[j + 1]
+                speed, turn = self._rates(a, b)
+                if speed + turn * self.wheel_offset_m < self.stopped_speed_m_s:
+                    delay = a.t_s - self.samples[lost].t_s
+                    break
+                j += 1
+            delays.append(delay)
         return delays
 
     def summary(self, can_transport: str) -> dict[str, object]:
