@@ -595,3 +595,17 @@ def test_whatever_arrives_every_frame_sent_is_finite_and_within_limits(events: l
     assert all(math.isfinite(x) and abs(x) < 1e15 for x in pose)
     snapshot = core.axis_snapshot("left", now)
     assert math.isfinite(snapshot.position_turns) and abs(snapshot.position_turns) <= 1e9
+
+
+def test_the_first_send_after_each_camera_frames_command_is_announced_once() -> None:
+    bench = Bench()
+    bench.run(0.3)  # brought up
+    assert bench.core.take_first_send_of_frame() is None  # zeros from no command are nobody's frame
+    bench.deliver(bench.core.on_velocity_command(0.2, 0.0, bench.now, 111))
+    first = bench.core.take_first_send_of_frame()
+    assert first is not None and first.source_stamp_ns == 111 and first.fresh
+    assert bench.core.take_first_send_of_frame() is None  # once per frame
+    bench.deliver(bench.core.tick(bench.now + 0.02))  # the fixed-rate resend of the same command
+    assert bench.core.take_first_send_of_frame() is None
+    bench.deliver(bench.core.on_velocity_command(0.2, 0.0, bench.now + 0.03, 222))
+    assert bench.core.take_first_send_of_frame().source_stamp_ns == 222

@@ -118,6 +118,7 @@ class DriverCore:
         self._ever_ready = False
         self._was_fresh = False
         self._last_sent: SentCommand | None = None
+        self._announced_source_ns = 0
 
     # --- inputs -----------------------------------------------------------------------
 
@@ -244,6 +245,16 @@ class DriverCore:
     @property
     def last_sent(self) -> SentCommand | None:
         return self._last_sent
+
+    def take_first_send_of_frame(self) -> SentCommand | None:
+        """The last Set_Input_Vel pair sent, if it is the first one following a command derived from
+        a camera frame not announced yet (then it is marked announced), else None: what the shell
+        publishes as WheelCommand, the end of the camera-to-wheel latency chain."""
+        sent = self._last_sent
+        if sent is None or not sent.fresh or sent.source_stamp_ns == self._announced_source_ns:
+            return None
+        self._announced_source_ns = sent.source_stamp_ns
+        return sent
 
     def odometry_estimate(self) -> OdometryEstimate:
         return self.odometry.estimate()

@@ -76,8 +76,6 @@ class MotorDriverProcess:
             raise
         self._receiver = threading.Thread(target=self._receive_loop, name=f"{COMPONENT}-can-rx", daemon=True)
         self._published_steps = -1
-        self._announced_source_ns = 0
-        self._announce_lock = threading.Lock()
 
     # --- Zenoh callbacks --------------------------------------------------------------
 
@@ -89,9 +87,8 @@ class MotorDriverProcess:
             if frames:
                 self.link.send_frames(frames)
             sent_ns = self.node.now_ns()
-            sent = self.core.last_sent
-        if frames:
-            self._announce(sent, sent_ns)
+            first_of_frame = self.core.take_first_send_of_frame() if frames else None
+        self._announce(first_of_frame, sent_ns)
 
     def _on_estop(self, message: EmergencyStop) -> None:
         now = self._clock()
@@ -156,19 +153,17 @@ class MotorDriverProcess:
             frames = self.core.tick(now)
             self.link.send_frames(frames)
             sent_ns = self.node.now_ns()
-            sent = self.core.last_sent
+            first_of_frame = self.core.take_first_send_of_frame()
             health, detail = combine_health(self.core.status(now), link.detail, link.recent_bus_errors)
-        self._announce(sent, sent_ns)
+        self._announce(first_of_frame, sent_ns)
         self._sync_counters()
         self.node.set_health(health, detail)
 
     def _announce(self, sent: SentCommand | None, sent_ns: int) -> None:
-        """WheelCommand for the first Set_Input_Vel pair derived from each camera frame, stamped when
-        it went to the bus: the end of the camera-to-wheel latency chain (header.source_stamp_ns)."""
-        with self._announce_lock:  # both the command callback and the tick announce
-            if sent is None or not sent.fresh or sent.source_stamp_ns == self._announced_source_ns:
-                return
-            self._announced_source_ns = sent.source_stamp_ns
+        """WheelCommand for the first Set_Input_Vel pair derived from a camera frame (the core says
+        which), stamped when it went to the bus."""
+        if sent is None:
+            return
         wheels = self.core.mapping.wheel_rad(sent.motor_turns_s)
         try:
             self._wheel_command.publish(WheelCommand(
