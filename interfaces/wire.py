@@ -17,7 +17,7 @@ from typing import TypeVar
 
 import msgspec
 
-from interfaces.messages import MAX_IMAGE_BYTES, MESSAGE_TYPES
+from interfaces.messages import MAX_IMAGE_BYTES, MESSAGE_TYPES, Header
 
 ENCODING_PREFIX = "application/msgpack;objservo/"
 # A payload can hold one image plus a little framing; anything bigger is refused
@@ -113,6 +113,34 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M], *, key: s
         raise DecodeError(key, f"not msgpack for {expected.__name__}: {error}") from None
     except (ValueError, TypeError, OverflowError, RecursionError, MemoryError) as error:
         raise DecodeError(key, f"undecodable {expected.__name__}: {error!r}") from None
+
+
+def _header_decoder(message_type: type[msgspec.Struct]) -> msgspec.msgpack.Decoder:
+    stamps = msgspec.defstruct(f"{message_type.__name__}Header", [("header", Header)], tag=message_type.__name__)
+    return msgspec.msgpack.Decoder(stamps)
+
+
+# The header alone, the rest of the payload skipped unread (a 900 KB image's data is never copied).
+_HEADER_DECODERS: dict[type, msgspec.msgpack.Decoder] = {t: _header_decoder(t) for t in MESSAGE_TYPES
+                                                          if "header" in t.__struct_fields__}
+
+
+def decode_header(payload: bytes | bytearray | memoryview, expected: type[msgspec.Struct], *,
+                  key: str = "?") -> Header:
+    """Only the Header of a payload of type `expected` (its tag checked); DecodeError otherwise.
+
+    For observers that need the stamps of every message but not their content
+    (latency probes, a recorder's index); a component acting on a message uses `decode`.
+    """
+    decoder = _HEADER_DECODERS.get(expected)
+    if decoder is None:
+        raise DecodeError(key, f"{expected.__name__} is not a registered message type with a header")
+    try:
+        return decoder.decode(payload).header  # type: ignore[no-any-return]
+    except msgspec.ValidationError as error:
+        raise DecodeError(key, f"invalid {expected.__name__} header: {_explain(error)}") from None
+    except (msgspec.DecodeError, ValueError, TypeError, OverflowError, RecursionError, MemoryError) as error:
+        raise DecodeError(key, f"not msgpack for {expected.__name__}: {error}") from None
 
 
 def _explain(error: msgspec.ValidationError) -> str:

@@ -162,3 +162,16 @@ def test_numpy_scalars_are_sent_as_numbers_and_nan_still_refused() -> None:
         wire.encode(m.VelocityCommand(header=m.Header(stamp_ns=1), v=np.float64("nan"), omega=0.0))
     with pytest.raises(wire.EncodeError, match="cannot encode"):
         wire.encode(m.VelocityCommand(header=m.Header(stamp_ns=1), v=object(), omega=0.0))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("message_type", [t for t in m.MESSAGE_TYPES if "header" in t.__struct_fields__],
+                         ids=lambda t: t.__name__)
+def test_decode_header_reads_the_header_alone_and_checks_the_type(message_type: type[msgspec.Struct]) -> None:
+    message = SAMPLES[message_type]
+    payload = wire.encode(message)
+    assert wire.decode_header(payload, message_type) == message.header
+    other = m.Image if message_type is not m.Image else m.WheelCommand
+    with pytest.raises(wire.DecodeError, match="invalid"):
+        wire.decode_header(payload, other)
+    with pytest.raises(wire.DecodeError):
+        wire.decode_header(b"\xc1garbage", message_type)

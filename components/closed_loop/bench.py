@@ -35,21 +35,15 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgspec
 import numpy as np
 
-from interfaces.messages import Header
+from interfaces import wire
+from interfaces.messages import Image
 
 STAGES = ("camera", "matcher", "estimator", "controller", "motor_driver")
 # Each stage's point in a frame's trace; the first point is the frame's publication.
 POINTS = ("published", "image", "correspondences", "pose", "command", "can_send")
 PIPELINE_PROCESSES = ("sim", "camera", "matcher", "estimator", "controller", "motor_driver")
-
-
-class _ImageStamps(msgspec.Struct, tag="Image"):
-    """An Image's header alone: the rest of the message is skipped, not decoded."""
-
-    header: Header
 
 
 def percentile_ms(samples_ns: list[int], q: float) -> float | None:
@@ -163,15 +157,13 @@ class _Probe:
         self.node = Node("bench_probe", robot_id, install_signal_handlers=False)
         self.node.subscribe(keys.SIM_GROUND_TRUTH,
                             lambda m: trace.frame_published(m.header.stamp_ns, m.wall_stamp_ns))
-        image_stamps = msgspec.msgpack.Decoder(_ImageStamps)
-
         def on_image(sample) -> None:  # noqa: ANN001 - zenoh.Sample
             arrived = time.time_ns()
             try:
-                stamps = image_stamps.decode(sample.payload.to_bytes())
-            except msgspec.DecodeError:
+                header = wire.decode_header(sample.payload.to_bytes(), Image)
+            except wire.DecodeError:
                 return
-            trace.reached("image", stamps.header.source_stamp_ns, arrived)
+            trace.reached("image", header.source_stamp_ns, arrived)
 
         self._image_subscriber = self.node.session.declare_subscriber(keys.CAMERA_IMAGE.key(robot_id), on_image)
         self.node.subscribe(keys.MATCHER_CORRESPONDENCES, self._arrival("correspondences"))
