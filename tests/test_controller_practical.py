@@ -266,3 +266,37 @@ def test_robot_seen_from_goal_is_the_inverse_of_the_relative_pose() -> None:
     robot = goal.compose(Pose2D(-0.7, 0.2, 0.1))  # 0.7 m behind, 0.2 m to the goal's left
     behind, sideways = robot_seen_from_goal(relative_camera_pose(robot, goal))
     assert behind == pytest.approx(0.7) and sideways == pytest.approx(0.2)
+
+
+def _park_with_delay(start_in_goal: Pose2D, params: PracticalParameters, delay_periods: int = 3,
+                     seconds: float = 60.0, seed: int = 0) -> tuple[int, RelativePose]:
+    """A 30 Hz loop with the pipeline's camera-to-wheel delay (commands act `delay_periods` late),
+    a 50 ms motor lag and pose noise of σ = 0.8 mm / 0.02° (the estimator's near the goal).
+    Returns how many times the controller entered PARKED, and the final relative pose."""
+    import collections
+
+    rng = np.random.default_rng(seed)
+    controller, goal, pose, dt = PracticalController(params), Pose2D(0.0, 0.0, 0.0), start_in_goal, RATE_30HZ
+    pending = collections.deque([Command(0.0, 0.0)] * delay_periods)
+    v = omega = 0.0
+    entries, was_parked = 0, False
+    for _ in range(int(seconds / dt)):
+        true = relative_camera_pose(pose, goal)
+        measured = RelativePose(true.theta + rng.normal(0.0, math.radians(0.02)), true.t_x + rng.normal(0.0, 8e-4),
+                                true.t_y + rng.normal(0.0, 8e-4))
+        pending.append(controller.step(measured, dt))
+        target = pending.popleft()
+        for _ in range(10):  # the motors follow through a first-order lag
+            v += (target.v - v) * 0.1 * dt / 0.05
+            omega += (target.omega - omega) * 0.1 * dt / 0.05
+            pose = integrate_unicycle(pose, Command(v, omega), 0.1 * dt)
+        parked = controller.mode is ControllerMode.PARKED
+        entries += int(parked and not was_parked)
+        was_parked = parked
+    return entries, relative_camera_pose(pose, goal)
+
+
+@pytest.mark.parametrize("start", [Pose2D(-1.8, -1.0, 0.26), Pose2D(-1.6, 1.2, -0.35), Pose2D(-2.4, -0.25, -0.14)])
+def test_with_the_pipelines_delay_the_terminal_branches_settle_instead_of_toggling(start: Pose2D) -> None:
+    entries, final = _park_with_delay(start, PracticalParameters())
+    assert entries <= 3 and math.hypot(final.t_x, final.t_y) < 5e-3 and abs(math.degrees(final.theta)) < 0.3

@@ -43,8 +43,9 @@ the paper in these ways, each for the reason given:
    line) close at most 1/settle_periods (4) of the remaining error per period
    instead of all of it: with a camera-to-wheel delay of 2–3 periods the
    one-period step overshot, and the robot toggled between parked and
-   rotating several times before it settled (6 times in a simulation with a
-   3-period delay, 2 with the cap).  Default
+   rotating several times before it settled (4–6 entries into PARKED in the
+   simulated runs' logs).  tests/test_controller_practical.py simulates a
+   3-period delay with motor lag: at most 3 entries from the shipped starts.  Default
    tolerances are twice the zero thresholds.  The paper's law never stops; it
    converges.
 6. Limits.  |v| ≤ v_max and |ω| ≤ omega_max by one common factor (the path's
