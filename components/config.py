@@ -13,7 +13,7 @@ import os
 import re
 import tomllib
 from pathlib import Path
-from typing import Annotated, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import msgspec
 
@@ -35,16 +35,20 @@ class Section(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=T
 def load_toml_config(path: str | os.PathLike[str], struct: type[S],
                      error: type[ValueError] = ConfigError) -> S:
     """Decode a TOML file into `struct`; `error` names the file and the offending key."""
+    return decode_config(read_toml(path, error), struct, source=str(path), error=error)
+
+
+def read_toml(path: str | os.PathLike[str], error: type[ValueError] = ConfigError) -> dict[str, Any]:
+    """A TOML file's tables, or `error` saying why the file cannot be had (missing, unreadable, not TOML)."""
     path = Path(path)
     try:
-        document = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise error(f"{path}: no such configuration file") from None
     except (OSError, UnicodeDecodeError) as problem:
         raise error(f"{path}: cannot be read ({problem})") from None
     except tomllib.TOMLDecodeError as problem:
         raise error(f"{path}: not valid TOML ({problem})") from None
-    return decode_config(document, struct, source=str(path), error=error)
 
 
 def decode_config(document: object, struct: type[S], *, source: str = "<config>",

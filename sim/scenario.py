@@ -13,13 +13,12 @@ Angles are degrees in files (`yaw_deg`) and radians everywhere else (`.pose()`).
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import msgspec
 
-from components.config import decode_config
+from components.config import decode_config, read_toml
 
 from interfaces.frames import Pose2D
 from interfaces.messages import Finite
@@ -257,20 +256,10 @@ def merge_tables(base: dict[str, Any], override: dict[str, Any]) -> dict[str, An
     return merged
 
 
-def _read_toml(path: Path) -> dict[str, Any]:
-    try:
-        with path.open("rb") as file:
-            return tomllib.load(file)
-    except OSError as error:
-        raise ScenarioError(f"{path}: cannot read: {error.strerror or error}") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ScenarioError(f"{path.name}: not valid TOML: {error}") from None
-
-
 def scenario_from_tables(tables: dict[str, Any], *, source: str = "<scenario>",
                          defaults: dict[str, Any] | None = None) -> Scenario:
     """Validate a parsed scenario (its tables laid over the defaults)."""
-    base = _read_toml(DEFAULTS_PATH) if defaults is None else defaults
+    base = read_toml(DEFAULTS_PATH, ScenarioError) if defaults is None else defaults
     merged = merge_tables(base, tables)
     return decode_config(merged, Scenario, source=source, error=ScenarioError)
 
@@ -278,4 +267,4 @@ def scenario_from_tables(tables: dict[str, Any], *, source: str = "<scenario>",
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Read, merge and validate a scenario file (a path, or the name of a shipped scenario)."""
     path = resolve_scenario_path(name_or_path)
-    return scenario_from_tables(_read_toml(path), source=path.name)
+    return scenario_from_tables(read_toml(path, ScenarioError), source=path.name)

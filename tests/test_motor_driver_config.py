@@ -67,7 +67,7 @@ def test_a_bad_value_is_refused_naming_its_key(document: dict, named: str) -> No
 
 
 def test_unreadable_or_invalid_files_say_which_file(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="cannot read .*missing.toml"):
+    with pytest.raises(ConfigError, match="missing.toml: no such configuration file"):
         load_config(tmp_path / "missing.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text("[geometry\nwheel_radius_m = 1\n")

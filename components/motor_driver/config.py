@@ -10,13 +10,12 @@ defaults below).
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import msgspec
 
-from components.config import decode_config
+from components.config import decode_config, read_toml
 from interfaces.odrive_can import MAX_NODE_ID, AxisError
 
 DEFAULT_CONFIG_PATH = Path(__file__).with_name("default.toml")
@@ -200,12 +199,4 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> DriverConfig
 def load_config(path: Path | str | None = None) -> DriverConfig:
     """Load and check a TOML config file (default: default.toml beside this module)."""
     path = DEFAULT_CONFIG_PATH if path is None else Path(path)
-    try:
-        text = path.read_text()
-    except OSError as error:
-        raise ConfigError(f"cannot read motor driver config {path}: {error.strerror or error}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: not valid TOML: {error}") from None
-    return parse_config(data, str(path))
+    return parse_config(read_toml(path, ConfigError), str(path))
