@@ -13,7 +13,7 @@ import pytest
 
 from components.controller.base import Command
 from components.controller.kinematics import integrate_unicycle
-from components.controller.pose_filter import FilterParameters, PoseFilter, Verdict
+from components.controller.pose_filter import DelayedPoseFilter, FilterParameters, PoseFilter, Verdict
 from components.controller.practical import PracticalController, PracticalParameters
 from components.controller.timed import TimedController, TimedParameters
 from interfaces.frames import Pose2D, RelativePose, relative_camera_pose
@@ -198,3 +198,63 @@ def test_a_consistent_wrong_solution_far_from_the_estimate_is_not_taken_for_a_pu
         pose_filter.predict(Command(0.0, 0.0), DT)
         verdict = pose_filter.update(noisy(wrong))
     assert verdict is Verdict.ACCEPTED and abs(pose_filter.estimate.t_x - wrong.t_x) < 0.01
+
+
+@pytest.mark.parametrize("true_delay_s", [0.1, 0.2])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_reversal_at_three_metres_is_followed_when_the_wheels_act_later_or_sooner_than_modelled(
+        true_delay_s: float, seed: int) -> None:
+    # Seen in the suite (seed 12, 10 Hz): backing off, then turning in, 3 m from the goal; the filter
+    # predicted the reversal 0.05 s off and, trusting its prediction at v ≈ 0, acted on poses 16-29 mm off
+    # while the raw ones were within 11 mm.  The wheels here follow each command true_delay_s late, the
+    # filter is told 0.15 s; poses σ = 8 mm / 0.05° with that covariance.
+    dt, sigma_xy, sigma_theta, fine = 0.1, 0.008, math.radians(0.05), 0.001
+    rng = np.random.default_rng(seed)
+    covariance = np.diag([sigma_theta**2, sigma_xy**2, sigma_xy**2])
+    delayed = DelayedPoseFilter(FilterParameters(), motion_delay_s=0.15)
+    goal, robot = Pose2D(0.0, 0.0, 0.0), Pose2D(-3.0, 0.5, 0.2)
+    sent: list[tuple[float, Command]] = []
+    v, omega, errors = -0.4, 0.3, []
+    for k in range(60):
+        if k >= 20:  # reverse at 1 m/s², swing the camera the other way at 2 rad/s²
+            v, omega = min(0.4, v + 1.0 * dt), max(-0.5, omega - 2.0 * dt)
+        true = relative_camera_pose(robot, goal)
+        delayed.step(RelativePose(true.theta + rng.normal(0, sigma_theta), true.t_x + rng.normal(0, sigma_xy),
+                                  true.t_y + rng.normal(0, sigma_xy)), dt, covariance)
+        if k > 5:
+            errors.append(math.hypot(delayed.estimate.t_x - true.t_x, delayed.estimate.t_y - true.t_y))
+        command = Command(v, omega)
+        delayed.sent(command)
+        sent.append((k * dt, command))
+        for i in range(round(dt / fine)):
+            acting_since = k * dt + i * fine - true_delay_s
+            acting = next((c for since, c in reversed(sent) if since <= acting_since), Command(0.0, 0.0))
+            robot = integrate_unicycle(robot, acting, fine)
+    assert max(errors) < 0.02  # without the command-timing term: 60-75 mm in 5 of these 6 runs
+
+
+def test_a_pose_the_estimator_itself_calls_too_uncertain_is_neither_acted_on_nor_acquired() -> None:
+    # Seed 31 of the suite: 6.5 m from the bed on 13 matches the estimator gave poses 3 m and 50° off with
+    # σ 0.12-0.19 m and 2-3°, consistent for frames on end; three of them were acquired and acted on.
+    rng = np.random.default_rng(4)
+    truth = RelativePose(0.05, 2.5, 0.3)
+    wrong = RelativePose(truth.theta + math.radians(50.0), truth.t_x - 2.5, truth.t_y + 1.7)
+    loose = np.diag([math.radians(2.5) ** 2, 0.15**2, 0.15**2])
+    tight = np.diag([SIGMA_THETA**2, SIGMA_XY**2, SIGMA_XY**2])
+
+    def noisy(pose: RelativePose) -> RelativePose:
+        return RelativePose(pose.theta + rng.normal(0, SIGMA_THETA), pose.t_x + rng.normal(0, SIGMA_XY),
+                            pose.t_y + rng.normal(0, SIGMA_XY))
+
+    fresh = PoseFilter(FilterParameters())
+    assert [fresh.update(noisy(wrong), loose) for _ in range(10)] == [Verdict.UNCERTAIN] * 10
+    assert fresh.estimate is None  # ten consistent poses, none of them worth acting on
+    pose_filter = PoseFilter(FilterParameters())
+    for _ in range(30):
+        pose_filter.predict(Command(0.0, 0.0), DT)
+        pose_filter.update(noisy(truth), tight)
+    for _ in range(60):  # two seconds of them: never taken for a push
+        pose_filter.predict(Command(0.0, 0.0), DT)
+        assert pose_filter.update(noisy(wrong), loose) is Verdict.UNCERTAIN
+    assert math.hypot(pose_filter.estimate.t_x - truth.t_x, pose_filter.estimate.t_y - truth.t_y) < 0.005
+    assert pose_filter.rejected_in_a_row == 60  # the law brakes after max_rejected of them

@@ -151,3 +151,24 @@ def test_a_short_occlusion_is_waited_out_without_searching() -> None:
     assert ControllerMode.LOST in modes and ControllerMode.SEARCHING not in modes
     assert modes[-1] is ControllerMode.PARKED
     assert _error(robot, Pose2D(0.0, 0.0, 0.0))[0] < 0.005
+
+
+def test_backing_off_ends_at_the_perception_range_with_the_reason() -> None:
+    # Straight ahead 4.6 m: backing off 1 m would take the camera to 5.6 m from the object, where the
+    # estimator's poses are not worth acting on (seed 31 of the suite, 6.5 m: 3 m wrong, σ 0.15 m).
+    from components.controller.search import Search, SearchPhase
+
+    params = SearchParameters(wait_s=0.0, backoff_distance=1.0, max_object_distance=5.0)
+    goal_seen = RelativePose(0.0, 4.6 - OBJECT_IN_GOAL[0], 0.0)  # the goal camera 2.05 m ahead of the camera
+    search = Search(params, goal_seen, OBJECT_IN_GOAL, started_s=0.0)
+    moved, t, phases = Pose2D(0.0, 0.0, 0.0), 0.0, []
+    while t < 20.0:
+        step = search.step(t, moved)
+        phases.append(step.phase)
+        if step.phase is SearchPhase.FAILED:
+            break
+        moved = integrate_unicycle(moved, step.command, DT)
+        t += DT
+    assert phases[-1] is SearchPhase.FAILED and SearchPhase.BACKING_OFF in phases
+    assert "perception range" in search.reason
+    assert 0.38 <= search.backed_off <= 0.42  # 4.6 → 5.0 m, not the full metre

@@ -168,3 +168,29 @@ def test_every_start_near_the_goal_parks_without_a_limit_cycle() -> None:
         if run["park_s"] is None:
             failed.append(((x, y, off), round(run["final_xy_mm"], 1)))
     assert failed == []
+
+
+def test_backing_off_for_room_never_takes_the_camera_beyond_the_perception_range() -> None:
+    # The push of the test above, with the perception range just beyond where it starts (1.69 m from the
+    # object): the law backs off up to it, not beyond as it does unbounded, and still parks in view.
+    from dataclasses import replace
+
+    start = Pose2D(-0.1, -0.54, math.radians(-12.0))
+    default, limits = make_law("timed", CONDITIONS)
+    assert isinstance(default, TimedController)
+
+    def farthest_while_backing_off(controller: TimedController) -> tuple[float, dict]:
+        distances: list[float] = []
+
+        def watch(t: float, pose: Pose2D, command: object) -> None:
+            if controller.phase is TimedPhase.BACKING_OFF:
+                distances.append(math.hypot(pose.x - 1.5, pose.y))  # the object 1.5 m ahead of GOAL
+        run = simulate_parking(controller, limits, start, GOAL, CONDITIONS, on_step=watch)
+        assert distances, "it backed off"
+        return max(distances), run
+
+    unbounded, _ = farthest_while_backing_off(default)
+    bounded, run = farthest_while_backing_off(TimedController(replace(default.params, max_object_distance=1.85)))
+    assert unbounded > 1.95  # the bound below bites
+    assert bounded < 1.85 + 0.02  # a frame's travel and the commands in flight
+    assert run["park_s"] is not None and run["worst_object_bearing_deg"] < CAMERA_HALF_FOV_DEG

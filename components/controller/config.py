@@ -56,6 +56,10 @@ class ControllerConfig(Section, frozen=True):
     # "" : the object is taken to be 1.5 m ahead of the goal camera.
     model: str = ""
     search: SearchSection = msgspec.field(default_factory=SearchSection)
+    # The camera's farthest distance from the object worth driving to: backing off (the timed law's for
+    # room, the search's) ends there.  Beyond it the estimator has too few matches to act on; 5 m is the
+    # farthest start `objservo sim-suite` makes (3.5 m from a goal 1.5 m in front of the bed).
+    perception_range_m: Annotated[float, msgspec.Meta(gt=0.0, le=1e3)] = 5.0
 
 
 def search_parameters(config: ControllerConfig):  # noqa: ANN201 - components.controller.search.SearchParameters
@@ -64,7 +68,8 @@ def search_parameters(config: ControllerConfig):  # noqa: ANN201 - components.co
     s = config.search
     return SearchParameters(enabled=s.enabled, wait_s=s.wait_s, turn_rate=s.turn_rate_rad_s,
                             max_turn=math.radians(s.max_turn_deg), backoff_speed=s.backoff_speed_m_s,
-                            backoff_distance=s.backoff_distance_m, max_search_s=s.max_search_s)
+                            backoff_distance=s.backoff_distance_m, max_search_s=s.max_search_s,
+                            max_object_distance=config.perception_range_m)
 
 
 def resolve_model(model_path: str, relative_to: str) -> str:
@@ -127,10 +132,11 @@ def build_law(config: ControllerConfig, model_path: str = ""):  # noqa: ANN201 -
     if config.law == "timed":
         from components.controller.timed import timed_controller_from_overrides
 
+        overrides = {"max_object_distance": config.perception_range_m, **config.timed}
         if not model_path:
-            return timed_controller_from_overrides(config.timed)
+            return timed_controller_from_overrides(overrides)
         # Where the taught object is: the law's view clamp aims at it (not at a default 1.5 m ahead).
-        return timed_controller_from_overrides(config.timed, _view_model(model_path),
+        return timed_controller_from_overrides(overrides, _view_model(model_path),
                                                object_in_goal(model_path, model_path)[0])
     if config.law == "paper":
         return strict_paper_controller(limits=limits)

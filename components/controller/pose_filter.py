@@ -11,6 +11,10 @@ Q has two parts:
 - robot motion: the wheels do not do exactly what was commanded (motor lag, slip, the
   camera-to-wheel delay): σ = `motion_fraction` of the commanded translation and
   rotation, the rotation error also swinging the goal's position by |t|·δφ;
+- when the command acted: the camera-to-wheel delay varies (load, motor lag) by
+  `delay_sigma_s`; over an interval in which the command changed from c₀ to c₁ the motion
+  is uncertain by σ_τ·|c₁ − c₀| (reversing or swinging the camera at 3 m, the prediction
+  was 30-50 mm off when this term was missing, and the filter trusted it);
 - object motion: a random walk of the goal, σ_xy, σ_θ per √s, scaled by q ≥ 1, which
   adapts to the innovations (covariance matching, Mehra 1972): the normalised innovation
   squared NIS = yᵀS⁻¹y has mean 3 (three components) when the filter's model is right.
@@ -22,7 +26,9 @@ Update: the measurement covariance R is the estimator's own (RelativePoseEstimat
 .covariance), floored at `min_sigma_*` (the estimator's first-order covariance is
 optimistic when it has many matches) and `covariance_scale` times it.  A measurement with
 NIS above `gate_chi2` (χ² with 3 degrees of freedom, 99.9 %: 16.3) is rejected: it does
-not touch the state, so one wild pose moves nothing.  Rejected measurements start a
+not touch the state, so one wild pose moves nothing.  A measurement whose own σ exceeds `max_sigma_xy` / `max_sigma_theta` is not used at all
+(UNCERTAIN): a dozen matches far away give such poses, and sometimes a consistent wrong one.
+Rejected measurements start a
 candidate track (same prediction, object process noise of a bed pushed at
 `candidate_speed`); when `confirm_frames` measurements in a row agree with the candidate,
 the object has really moved faster than the main track could follow: the candidate
@@ -65,6 +71,7 @@ class Verdict(enum.Enum):
     ACCEPTED = "accepted"  # fused into the estimate
     REJECTED = "rejected"  # beyond the gate: ignored (an outlier, or the start of a move)
     MOVED = "moved"  # a candidate confirmed: the object moved, the estimate jumped to it
+    UNCERTAIN = "uncertain"  # the estimator's own σ is beyond what is worth acting on: not used at all
 
 
 @dataclass(frozen=True)
@@ -74,7 +81,10 @@ class FilterParameters:
     min_sigma_xy: float = 0.0005  # floor on the estimator's σ [m]
     min_sigma_theta: float = math.radians(0.01)
     covariance_scale: float = 1.0
-    motion_fraction: float = 0.2  # σ of the executed motion, per unit of commanded motion (delay varies with load)
+    motion_fraction: float = 0.05  # σ of the executed motion, per unit of commanded motion (slip, lag; the delay: below)
+    # σ of the moment a command starts to act [s] (the camera-to-wheel latency varies with load, the motors
+    # lag): where the command changes within an interval, the motion over it is uncertain by σ·Δv, σ·Δω.
+    delay_sigma_s: float = 0.05
     object_sigma_xy: float = 0.001  # random walk of a standing object [m/√s] (q = 1)
     object_sigma_theta: float = math.radians(0.02)  # [rad/√s]
     q_max: float = 1e6  # q at most: σ_xy·√q_max = 1 m/√s (a bed pushed 0.5 m and 25° in 1.5 s)
@@ -89,16 +99,22 @@ class FilterParameters:
     # carried the object there.  The suite saw the estimator hold a pose 1.1 m and 43° off for 7 frames.
     max_jump_xy: float = 0.5
     max_jump_theta: float = math.radians(25.0)
+    # A pose whose own σ is beyond these is not acted on, nor counted towards acquiring or a move: far away
+    # on a dozen matches the estimator gives them, and a wrong solution with them (the suite saw one 3 m and
+    # 50° off, σ 0.12-0.19 m and 1.9-3°, three frames in a row).  A true pose at 5 m from the bed: σ ≈ 0.02 m.
+    max_sigma_xy: float = 0.06
+    max_sigma_theta: float = math.radians(1.0)
 
     def __post_init__(self) -> None:
         positive = (self.noise_xy, self.noise_theta, self.min_sigma_xy, self.min_sigma_theta, self.covariance_scale,
                     self.object_sigma_xy, self.object_sigma_theta, self.q_max, self.nis_high, self.gate_chi2,
-                    self.candidate_speed, self.candidate_turn_rate, self.max_jump_xy, self.max_jump_theta)  # fmt: skip
+                    self.candidate_speed, self.candidate_turn_rate, self.max_jump_xy, self.max_jump_theta,
+                    self.max_sigma_xy, self.max_sigma_theta)  # fmt: skip
         if not all(value > 0 and math.isfinite(value) for value in positive):
             raise ValueError(f"filter noise levels, gates and speeds must be positive and finite: {self}")
-        if not (self.motion_fraction >= 0 and 0 < self.nis_smoothing <= 1 and self.q_max >= 1
+        if not (self.motion_fraction >= 0 and self.delay_sigma_s >= 0 and 0 < self.nis_smoothing <= 1 and self.q_max >= 1
                 and self.confirm_frames >= 1):
-            raise ValueError(f"filter: motion_fraction ≥ 0, nis_smoothing in (0, 1], q_max ≥ 1, "
+            raise ValueError(f"filter: motion_fraction ≥ 0, delay_sigma_s ≥ 0, nis_smoothing in (0, 1], q_max ≥ 1, "
                              f"confirm_frames ≥ 1: {self}")
 
 
@@ -148,11 +164,17 @@ class _Track:
         f = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
         sigma_d = motion_fraction * math.hypot(arc.x, arc.y)
         sigma_phi = motion_fraction * abs(arc.yaw) + 0.5 * motion_fraction * sigma_d
-        swing = np.array([1.0, -predicted.t_y, predicted.t_x])  # ∂(θ, t_x, t_y)/∂Δφ
-        q_motion = np.diag([0.0, sigma_d**2, sigma_d**2]) + sigma_phi**2 * np.outer(swing, swing)
-        self.covariance = f @ self.covariance @ f.T + q_motion + object_q
         self.pose = predicted
+        self.covariance = f @ self.covariance @ f.T + object_q
+        self.add_motion_noise(sigma_d, sigma_phi)
         self.age_s += dt
+
+    def add_motion_noise(self, sigma_d: float, sigma_phi: float) -> None:
+        """The robot's own motion was uncertain by σ_d in position [m] and σ_φ in heading [rad]: a heading
+        error also swings the goal's position by |t|·δφ."""
+        swing = np.array([1.0, -self.pose.t_y, self.pose.t_x])  # ∂(θ, t_x, t_y)/∂Δφ
+        self.covariance = (self.covariance + np.diag([0.0, sigma_d**2, sigma_d**2])
+                           + sigma_phi**2 * np.outer(swing, swing))
 
     def innovation(self, measured: RelativePose, noise: FloatArray) -> tuple[FloatArray, FloatArray, float]:
         y = _difference(measured, self.pose)
@@ -228,6 +250,17 @@ class PoseFilter:
         with np.errstate(all="ignore"):
             self._predict(command, dt)
 
+    def command_changed(self, before: Command, after: Command) -> None:
+        """Within the interval just predicted the command went from `before` to `after`: when the change
+        acted is known to delay_sigma_s, so the motion is uncertain by that times the change (the motion
+        over [a, b] with delay τ is ∫ v from a−τ to b−τ; its derivative in τ is v(a−τ) − v(b−τ))."""
+        sigma_t = self.params.delay_sigma_s
+        with np.errstate(all="ignore"):  # absurd poses overflow here; update() drops a non-finite track
+            for track in (self._track, self._candidate):
+                if track is not None:
+                    track.add_motion_noise(sigma_t * abs(after.v - before.v),
+                                           sigma_t * abs(after.omega - before.omega))
+
     def _predict(self, command: Command, dt: float) -> None:
         p = self.params
         if self._track is not None:
@@ -245,8 +278,20 @@ class PoseFilter:
                 setattr(self, track, None)  # overflowed: start again from the next measurement
         return verdict
 
+    def too_uncertain(self, covariance: FloatArray | None) -> bool:
+        """Is the estimator's own σ beyond what is worth acting on (max_sigma_xy, max_sigma_theta)?"""
+        if covariance is None:
+            return False
+        p = self.params
+        return not (covariance[0, 0] <= p.max_sigma_theta**2
+                    and max(covariance[1, 1], covariance[2, 2]) <= p.max_sigma_xy**2)
+
     def _update(self, measured: RelativePose, covariance: FloatArray | None) -> Verdict:
         p = self.params
+        if self.too_uncertain(covariance):
+            if self._track is not None:
+                self.rejected_in_a_row += 1  # the estimate coasts on the commands meanwhile: bounded the same
+            return Verdict.UNCERTAIN
         noise = self.measurement_noise(covariance)
         if self._track is not None:
             y, s, nis = self._track.innovation(measured, noise)
@@ -331,8 +376,11 @@ class DelayedPoseFilter:
         end = self._clock_s - self.motion_delay_s
         while len(self._sent) > 1 and self._sent[1][0] <= start:
             self._sent.popleft()
-        for piece, command in self._pieces(start, end):
+        pieces = self._pieces(start, end)
+        for piece, command in pieces:
             self.filter.predict(command, piece)
+        if pieces:
+            self.filter.command_changed(pieces[0][1], pieces[-1][1])
         return self.filter.update(measured, covariance)
 
     def sent(self, command: Command) -> None:

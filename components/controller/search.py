@@ -10,8 +10,9 @@ on and the object's centre in the goal camera's frame (the taught model's points
    The object is most likely still there (an occlusion that lasts) or near it (pushed
    out of the narrow view), and the camera sees ±31° around its axis.
 3. BACKING_OFF: reversing straight away from the last sighting, keeping the camera on it,
-   for at most `backoff_distance`: the view widens with distance, so a bed pushed
-   sideways out of the view comes back into it.  Near the goal this is backing along
+   for at most `backoff_distance` and no farther than `max_object_distance` from it (the
+   perception range: beyond it the estimator's poses are not worth acting on): the view
+   widens with distance, so a bed pushed sideways out of the view comes back into it.  Near the goal this is backing along
    the goal's optical axis (which goes through the object).
 4. FAILED: stopped, with the reason; the loop resumes if the object is seen again.
 """
@@ -47,9 +48,11 @@ class SearchParameters:
     backoff_speed: float = 0.15  # [m/s]
     backoff_distance: float = 1.0  # [m]
     max_search_s: float = 30.0  # everything together at most this long
+    max_object_distance: float = 5.0  # [m] backing off ends this far from the last sighting
 
     def __post_init__(self) -> None:
-        values = (self.turn_rate, self.turn_gain, self.max_turn, self.aligned, self.backoff_speed, self.max_search_s)
+        values = (self.turn_rate, self.turn_gain, self.max_turn, self.aligned, self.backoff_speed, self.max_search_s,
+                  self.max_object_distance)
         if not (all(v > 0 and math.isfinite(v) for v in values) and self.wait_s >= 0 and self.backoff_distance >= 0):
             raise ValueError(f"search: rates, gains, angles and times must be positive and finite: {self}")
 
@@ -80,9 +83,14 @@ class Search:
         self.turned = 0.0
         self.backed_off = 0.0
 
+    def sighting_after(self, moved: Pose2D) -> tuple[float, float]:
+        """Where the last sighting is (x forward, y left) [m] after the robot moved by `moved`."""
+        x, y = moved.inverse().compose(Pose2D(self.sighting[0], self.sighting[1], 0.0))[:2]
+        return x, y
+
     def bearing(self, moved: Pose2D) -> float:
         """The last sighting's bearing [rad] (left positive) after the robot moved by `moved`."""
-        x, y = moved.inverse().compose(Pose2D(self.sighting[0], self.sighting[1], 0.0))[:2]
+        x, y = self.sighting_after(moved)
         return math.atan2(y, x)
 
     def step(self, now_s: float, moved: Pose2D) -> SearchStep:
@@ -108,10 +116,13 @@ class Search:
             self.phase, self._backoff_start = SearchPhase.BACKING_OFF, moved
         assert self._backoff_start is not None
         self.backed_off = math.hypot(moved.x - self._backoff_start.x, moved.y - self._backoff_start.y)
-        if self.backed_off < p.backoff_distance:
+        distance = math.hypot(*self.sighting_after(moved))
+        if self.backed_off < p.backoff_distance and distance < p.max_object_distance:
             omega = max(-p.turn_rate, min(p.turn_rate, p.turn_gain * bearing))
             return SearchStep(Command(-p.backoff_speed, omega), self.phase,
                               f"backing off from the last sighting, {self.backed_off:.2f} m")
+        if self.backed_off < p.backoff_distance:
+            return self._fail(f"backed off to {distance:.1f} m from the last sighting, the perception range")
         return self._fail("searched its bounds")
 
     def _fail(self, why: str) -> SearchStep:

@@ -51,7 +51,8 @@ towards the object, y to the left, heading φ; the goal at the origin):
    `backoff_min_side` to the side, it reverses at up to `backoff_speed` with the camera
    as close to the goal's heading as the view allows, until that slack is
    `backoff_exit_slack` (the practical law's deviation 7, with a test of room instead of
-   a fixed ratio); once under way only a lack of room worse by `backoff_late_margin`
+   a fixed ratio), for at most `backoff_max` and never beyond `max_object_distance` from
+   the object (the perception range: farther, the poses are not worth acting on); once under way only a lack of room worse by `backoff_late_margin`
    turns it back.  Level with the goal but beside it (the view's edge kept it from
    turning in), it reverses `reapproach_factor` times the miss (at least
    `reapproach_min`), turning away from the goal's side as a parallel park does, and
@@ -179,11 +180,16 @@ class TimedParameters:
     backoff_speed: float = 0.4
     backoff_max: float = 2.0
     backoff_turn_gain: float = 0.5
+    # Backing off stops once the camera is this far from the object [m]: beyond it the estimator has too
+    # few matches for a pose worth acting on (the suite's seed 31 backed off to 6.5 m, where 13 inliers gave
+    # poses 3 m off with σ 0.12-0.19 m).  The controller's config sets it (`perception_range_m`).
+    max_object_distance: float = 5.0
 
     def __post_init__(self) -> None:
         positive = (self.v_max, self.omega_max, self.accel_max, self.alpha_max, self.settle_periods, self.k_heading,
                     self.carrot_fraction, self.carrot_min, self.view_half_angle, self.object_distance,
-                    self.park_xy, self.park_theta, self.backoff_speed, self.backoff_max, self.max_rejected)  # fmt: skip
+                    self.park_xy, self.park_theta, self.backoff_speed, self.backoff_max, self.max_rejected,
+                    self.max_object_distance)  # fmt: skip
         if not all(value > 0 and math.isfinite(value) for value in positive):
             raise ValueError(f"limits, gains and thresholds must be positive and finite: {self}")
         if not 0.0 < self.braking_fraction <= 1.0:
@@ -290,9 +296,12 @@ class TimedController:
             # turning for a small move, and the same short re-approach then repeated for 70 s (bed_pushed).
         if self._estimate is None:
             desired = self._enter(TimedPhase.ACQUIRING, STOP)
+            if self.verdict is Verdict.UNCERTAIN:
+                self.detail = "acquiring: the pose is too uncertain to act on"
         elif self._delayed.filter.rejected_in_a_row >= self.params.max_rejected:
             desired = self._enter(TimedPhase.WAITING, STOP)
-            self.detail = f"{self._delayed.filter.rejected_in_a_row} poses in a row disagree with the estimate"
+            self.detail = (f"{self._delayed.filter.rejected_in_a_row} poses in a row disagree with the estimate "
+                           f"or are too uncertain")
         else:
             acting = self._predicted(self._estimate)
             backing_off = self._backing_off(acting, dt)
@@ -457,7 +466,7 @@ class TimedController:
             self._backed_off_m += abs(self._previous.v) * dt
             if slack >= p.backoff_exit_slack:
                 return None
-            if self._backed_off_m >= p.backoff_max:
+            if self._backed_off_m >= p.backoff_max or self._beyond_perception(robot):
                 self._backoff_spent = True
                 return None
             return self._backing_command(robot, dt)
@@ -471,10 +480,16 @@ class TimedController:
         threshold = p.backoff_enter_slack - (0.0 if self._fresh_approach else p.backoff_late_margin)
         self._fresh_approach = False
         if (not self._backoff_spent and not near_the_end and slack < threshold
-                and abs(robot.y) > p.backoff_min_side):
+                and abs(robot.y) > p.backoff_min_side and not self._beyond_perception(robot)):
             self._backed_off_m = 0.0
             return self._enter(TimedPhase.BACKING_OFF, self._backing_command(robot, dt))
         return None
+
+    def _beyond_perception(self, robot: Pose2D) -> bool:
+        """Is the camera at least `max_object_distance` from the object (on the goal's axis,
+        `object_distance` ahead of the goal)?"""
+        p = self.params
+        return math.hypot(p.object_distance - robot.x, robot.y) >= p.max_object_distance
 
     def _backing_command(self, robot: Pose2D, dt: float) -> Command:
         """Reverse with the camera as close to the goal's heading as the view allows: that gains room along
