@@ -233,6 +233,12 @@ class ControllerState(_Message, frozen=True):
     v: Finite
     omega: Finite
     detail: Text = ""
+    # The body's motion since the previous pose the law was given, as the wheel odometry measured it
+    # (x forward, y left [m], yaw [rad]), when the law's filter predicted with it (odometry_used).
+    odometry_used: bool = False
+    moved_x: Finite = 0.0
+    moved_y: Finite = 0.0
+    moved_yaw: Finite = 0.0
 
 
 class WheelCommand(_Message, frozen=True):

@@ -41,7 +41,7 @@ from components.estimator.node import PoseEstimator
 from interfaces import messages as m
 from interfaces import wire
 from interfaces.config import load_toml_config
-from interfaces.frames import RelativePose
+from interfaces.frames import Pose2D, RelativePose
 from interfaces.reference_model import load_model
 
 HOLD_MODES = (m.ControllerMode.IDLE, m.ControllerMode.STALE, m.ControllerMode.LOST)
@@ -182,7 +182,11 @@ def replay_cores(path: Path) -> CoreReplay:
             assert used_stamp is not None
             dt = min(max((stamp - used_stamp) * 1e-9, min_dt), max_dt)
         try:
-            command = step_law(law, pose, dt, covariances.get(stamp))
+            # The odometry's motion the controller used: which driver samples had arrived is the wall
+            # clock's, so it is read from the recording (ControllerState.moved_*) as the skipped frames are.
+            moved = (Pose2D(state.moved_x, state.moved_y, state.moved_yaw)
+                     if state.odometry_used and not interrupted else None)
+            command = step_law(law, pose, dt, covariances.get(stamp), moved)
             mode = law.mode
         except ControllerInputError:
             command, mode = STOP, m.ControllerMode.LOST

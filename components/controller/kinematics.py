@@ -14,7 +14,7 @@ from interfaces.frames import Pose2D, RelativePose, goal_in_current_camera, rela
 
 from .base import Command
 
-__all__ = ["arc_increment", "integrate_unicycle", "predict_relative_pose"]
+__all__ = ["arc_increment", "integrate_unicycle", "predict_relative_pose", "relative_pose_after"]
 
 def arc_increment(command: Command, dt: float) -> Pose2D:
     """The body's displacement, in its own starting frame, after (v, ω) held for dt (exact arc)."""
@@ -32,5 +32,10 @@ def predict_relative_pose(pose: RelativePose, command: Command, dt: float) -> Re
     The goal seen from the current camera is `goal_in_current_camera(pose)` (frames.py);
     after the body moves by the arc Δ it is Δ⁻¹ ⊕ that.
     """
-    moved = arc_increment(command, dt).inverse().compose(goal_in_current_camera(pose))
-    return relative_pose_from_goal_in_current(moved)
+    return relative_pose_after(pose, arc_increment(command, dt))
+
+
+def relative_pose_after(pose: RelativePose, moved: Pose2D) -> RelativePose:
+    """The relative pose after the body moved by `moved` (in its frame before the motion: x forward,
+    y left), the goal camera standing still."""
+    return relative_pose_from_goal_in_current(moved.inverse().compose(goal_in_current_camera(pose)))

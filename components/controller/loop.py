@@ -23,6 +23,11 @@ clocked by the caller so they can be tested without middleware:
   (camera time: simulation time in simulation, the host clock on a robot), so
   the law's acceleration limits act in the robot's time even when a simulation
   runs faster than real time;
+- the law's pose filter predicts from one pose to the next with the robot's motion between their
+  camera stamps as the wheel odometry measured it (odometry.py; the driver's samples are stamped on
+  the same clock), and with the commands it sent when the odometry does not cover that stretch (no
+  driver, or its newest sample more than `ODOMETRY_CLOCK_TOLERANCE_S` from the pose's stamp: another
+  clock);
 - between poses the last command is held; it is re-sent at the node's tick so the
   motor driver's command timeout stays fed only while poses are fresh.
 
@@ -38,6 +43,7 @@ from dataclasses import dataclass
 
 from components.controller.base import STOP, Command, Controller, ControllerInputError
 from components.controller.kinematics import integrate_unicycle
+from components.controller.odometry import OdometryHistory, OdometrySample
 from components.controller.search import Search, SearchParameters, SearchPhase
 from interfaces.frames import Pose2D, RelativePose
 from interfaces.messages import ControllerMode
@@ -63,6 +69,7 @@ class Decision:
     camera_stamp_ns: int  # of the pose the command derives from (0: none)
     new: bool  # True when the law ran on a new pose this tick
     acted_on: RelativePose | None = None  # the pose the law acted on (its filtered estimate), when new
+    moved: Pose2D | None = None  # the odometry's motion since the previous pose the law was given, when new
 
 
 @dataclass(frozen=True)
@@ -86,6 +93,9 @@ class LoopTiming:
 _SEARCH_MODE = {SearchPhase.WAITING: ControllerMode.LOST, SearchPhase.TURNING: ControllerMode.SEARCHING,
                 SearchPhase.BACKING_OFF: ControllerMode.SEARCHING, SearchPhase.FAILED: ControllerMode.FAILED}
 ODOMETRY_MAX_AGE_S = 0.5
+# The newest odometry sample and a pose's camera stamp, one clock: a pose arrives within max_pose_age_s of
+# its frame, so a wider gap means the clocks differ (a simulation run faster than real time, a replay).
+ODOMETRY_CLOCK_TOLERANCE_S = 0.25
 
 
 class ControlLoop:
@@ -104,6 +114,7 @@ class ControlLoop:
         self._odometry: Pose2D | None = None
         self._odometry_s = -math.inf
         self._odometry_at_sighting: Pose2D | None = None
+        self.odometry_history = OdometryHistory()
         self._reckoned = Pose2D(0.0, 0.0, 0.0)  # the loop's own dead reckoning of its commands
         self._reckoned_at_sighting = self._reckoned
         self._reckoned_s: float | None = None
@@ -112,9 +123,19 @@ class ControlLoop:
         self._stale_since: float | None = None
         self._upstream_gone: str | None = None
 
-    def on_odometry(self, pose: Pose2D, received_s: float) -> None:
-        """The motor driver's odometry (its odom frame; only differences are used)."""
+    def on_odometry(self, pose: Pose2D, received_s: float, stamp_ns: int | None = None, v: float = 0.0,
+                    omega: float = 0.0) -> None:
+        """The motor driver's odometry (its odom frame; only differences are used); with its header's
+        stamp it also measures the motion between poses for the law's filter."""
         self._odometry, self._odometry_s = pose, received_s
+        if stamp_ns is not None:
+            self.odometry_history.add(OdometrySample(stamp_ns, pose, v, omega))
+
+    def _measured_motion(self, since_ns: int, until_ns: int) -> Pose2D | None:
+        newest = self.odometry_history.newest_ns
+        if newest is None or abs(newest - until_ns) > ODOMETRY_CLOCK_TOLERANCE_S * 1e9:
+            return None
+        return self.odometry_history.motion_between(since_ns, until_ns)
 
     def on_pose(self, sample: PoseSample) -> None:
         if self._latest is not None and sample.camera_stamp_ns < self._latest.camera_stamp_ns:
@@ -171,6 +192,7 @@ class ControlLoop:
         if sample.camera_stamp_ns == self._used_stamp:
             return Decision(self._last_command, self._last_mode, "holding until the next pose",
                             sample.camera_stamp_ns, new=False)
+        moved = None
         if self._interrupted:
             self.law.reset()
             dt = self.timing.nominal_dt_s
@@ -179,8 +201,9 @@ class ControlLoop:
             assert self._used_stamp is not None
             dt = (sample.camera_stamp_ns - self._used_stamp) * 1e-9
             dt = min(max(dt, self.timing.min_dt_s), self.timing.max_dt_s)
+            moved = self._measured_motion(self._used_stamp, sample.camera_stamp_ns)
         try:
-            command = self._step_law(sample, dt)
+            command = step_law(self.law, sample.pose, dt, sample.covariance, moved)
         except ControllerInputError as error:
             return self._hold_still(ControllerMode.LOST, f"pose rejected by the law: {error}",
                                     sample.camera_stamp_ns)
@@ -192,10 +215,7 @@ class ControlLoop:
         if self.search is not None and self._last_mode not in (ControllerMode.ACQUIRING, ControllerMode.IDLE):
             self.search = None  # found and acquired: the search is over
         return Decision(command, self._last_mode, getattr(self.law, "detail", ""), sample.camera_stamp_ns,
-                        new=True, acted_on=acted_on)
-
-    def _step_law(self, sample: PoseSample, dt: float) -> Command:
-        return step_law(self.law, sample.pose, dt, sample.covariance)
+                        new=True, acted_on=acted_on, moved=moved)
 
     def _note_sighting(self, pose: RelativePose) -> None:
         self._sighting = pose
@@ -222,9 +242,10 @@ class ControlLoop:
         return Decision(STOP, mode, detail, stamp, new=False)
 
 
-def step_law(law: Controller, pose: RelativePose, dt: float, covariance: tuple[float, ...] | None) -> Command:
-    """One step of a law, with the estimator's covariance where the law weighs poses by it
-    (the practical and timed laws' filter); the one place the loop and the recorded-run replay step a law."""
-    if covariance is not None and getattr(law, "accepts_covariance", False):
-        return law.step(pose, dt, covariance)  # type: ignore[call-arg]
+def step_law(law: Controller, pose: RelativePose, dt: float, covariance: tuple[float, ...] | None,
+             moved: Pose2D | None = None) -> Command:
+    """One step of a law, with the estimator's covariance and the odometry's motion where the law's filter
+    uses them (the practical and timed laws'); the one place the loop and the recorded-run replay step a law."""
+    if getattr(law, "accepts_covariance", False):
+        return law.step(pose, dt, covariance, moved)  # type: ignore[call-arg]
     return law.step(pose, dt)

@@ -59,7 +59,8 @@ def run_controller(config_path: Path, settings: ZenohSettings) -> int:
 
         def on_odometry(odometry: Odometry) -> None:
             with lock:
-                loop.on_odometry(Pose2D(odometry.x, odometry.y, odometry.yaw), time.monotonic())
+                loop.on_odometry(Pose2D(odometry.x, odometry.y, odometry.yaw), time.monotonic(),
+                                 odometry.header.stamp_ns, odometry.v, odometry.omega)
 
         def on_pose(estimate: RelativePoseEstimate) -> None:
             nonlocal last_pose
@@ -106,7 +107,10 @@ def run_controller(config_path: Path, settings: ZenohSettings) -> int:
                 states.publish(ControllerState(
                     header=states.header(source_stamp_ns=decision.camera_stamp_ns), law=law.name,
                     mode=decision.mode, z0=z.z0, z1=z.z1, z2=z.z2, v=decision.command.v,
-                    omega=decision.command.omega, detail=decision.detail))
+                    omega=decision.command.omega, detail=decision.detail,
+                    odometry_used=decision.moved is not None,
+                    **({} if decision.moved is None else {"moved_x": decision.moved.x, "moved_y": decision.moved.y,
+                                                          "moved_yaw": decision.moved.yaw})))
                 if decision.mode != previous_mode:
                     node.log.info("mode %s %s", decision.mode.value, decision.detail)
                     if decision.mode is ControllerMode.FAILED:

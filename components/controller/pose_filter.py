@@ -2,16 +2,19 @@
 
 State x = (θ, t_x, t_y), the paper's relative pose (interfaces/frames.py), covariance P.
 
-Prediction: the robot held the command (v, ω) for dt, so the goal camera seen from the
-current camera moves by the inverse of the exact unicycle arc (kinematics.py).  That map
+Prediction: the robot moved by an arc since the previous measurement, so the goal camera seen
+from the current camera moves by its inverse (kinematics.py).  The arc is the one the wheel
+odometry measured between the two camera stamps when the control loop has it (odometry.py:
+known to `odometry_fraction`, no delay to model), else the exact unicycle arcs of the commands
+the robot was following (`DelayedPoseFilter`: sent `motion_delay_s` earlier).  That map
 is affine in x (θ' = θ + Δφ; (t_x, t_y) rotated by Δφ and shifted), so the prediction of
 P is exact: P' = F P Fᵀ + Q with F = [[1, 0, 0], [0, c, −s], [0, s, c]], c, s of Δφ.
 Q has two parts:
 
-- robot motion: the wheels do not do exactly what was commanded (motor lag, slip, the
-  camera-to-wheel delay): σ = `motion_fraction` of the commanded translation and
-  rotation, the rotation error also swinging the goal's position by |t|·δφ;
-- when the command acted: the camera-to-wheel delay varies (load, motor lag) by
+- robot motion: the wheels do not do exactly what was commanded (motor lag, slip): σ =
+  `motion_fraction` of the commanded translation and rotation (`odometry_fraction` of the
+  measured one), the rotation error also swinging the goal's position by |t|·δφ;
+- predicting with the commands, when the command acted: the camera-to-wheel delay varies (load, motor lag) by
   `delay_sigma_s`; over an interval in which the command changed from c₀ to c₁ the motion
   is uncertain by σ_τ·|c₁ − c₀| (reversing or swinging the camera at 3 m, the prediction
   was 30-50 mm off when this term was missing, and the filter trusted it);
@@ -53,10 +56,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from interfaces.frames import RelativePose, wrap_angle
+from interfaces.frames import Pose2D, RelativePose, wrap_angle
 
 from .base import STOP, Command
-from .kinematics import arc_increment, predict_relative_pose
+from .kinematics import arc_increment, relative_pose_after
 
 __all__ = ["DelayedPoseFilter", "FilterParameters", "PoseFilter", "Verdict", "covariance_matrix",
            "filter_parameters_for"]
@@ -85,6 +88,8 @@ class FilterParameters:
     # σ of the moment a command starts to act [s] (the camera-to-wheel latency varies with load, the motors
     # lag): where the command changes within an interval, the motion over it is uncertain by σ·Δv, σ·Δω.
     delay_sigma_s: float = 0.05
+    # σ of the encoders' account of the motion, per unit of it (wheel radii, slip, 50 Hz samples interpolated)
+    odometry_fraction: float = 0.01
     object_sigma_xy: float = 0.001  # random walk of a standing object [m/√s] (q = 1)
     object_sigma_theta: float = math.radians(0.02)  # [rad/√s]
     q_max: float = 1e6  # q at most: σ_xy·√q_max = 1 m/√s (a bed pushed 0.5 m and 25° in 1.5 s)
@@ -112,9 +117,10 @@ class FilterParameters:
                     self.max_sigma_xy, self.max_sigma_theta)  # fmt: skip
         if not all(value > 0 and math.isfinite(value) for value in positive):
             raise ValueError(f"filter noise levels, gates and speeds must be positive and finite: {self}")
-        if not (self.motion_fraction >= 0 and self.delay_sigma_s >= 0 and 0 < self.nis_smoothing <= 1 and self.q_max >= 1
+        if not (self.motion_fraction >= 0 and self.delay_sigma_s >= 0 and self.odometry_fraction >= 0
+                and 0 < self.nis_smoothing <= 1 and self.q_max >= 1
                 and self.confirm_frames >= 1):
-            raise ValueError(f"filter: motion_fraction ≥ 0, delay_sigma_s ≥ 0, nis_smoothing in (0, 1], q_max ≥ 1, "
+            raise ValueError(f"filter: motion_fraction, delay_sigma_s, odometry_fraction ≥ 0, nis_smoothing in (0, 1], q_max ≥ 1, "
                              f"confirm_frames ≥ 1: {self}")
 
 
@@ -157,14 +163,13 @@ class _Track:
         self.frames = 1
         self.age_s = 0.0  # since its first measurement
 
-    def predict(self, command: Command, dt: float, object_q: FloatArray, motion_fraction: float) -> None:
-        predicted = predict_relative_pose(self.pose, command, dt)
-        arc = arc_increment(command, dt)
+    def predict(self, arc: Pose2D, dt: float, object_q: FloatArray, motion_fraction: float) -> None:
+        """The body moved by `arc` (its frame before: x forward, y left) over dt, known to motion_fraction."""
         c, s = math.cos(arc.yaw), math.sin(arc.yaw)
         f = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
         sigma_d = motion_fraction * math.hypot(arc.x, arc.y)
         sigma_phi = motion_fraction * abs(arc.yaw) + 0.5 * motion_fraction * sigma_d
-        self.pose = predicted
+        self.pose = relative_pose_after(self.pose, arc)
         self.covariance = f @ self.covariance @ f.T + object_q
         self.add_motion_noise(sigma_d, sigma_phi)
         self.age_s += dt
@@ -261,12 +266,20 @@ class PoseFilter:
                     track.add_motion_noise(sigma_t * abs(after.v - before.v),
                                            sigma_t * abs(after.omega - before.omega))
 
+    def predict_measured(self, moved: Pose2D, dt: float) -> None:
+        """The encoders say the body moved by `moved` (its frame before) over dt since the previous
+        measurement (odometry.py): no delay to model, known to odometry_fraction."""
+        with np.errstate(all="ignore"):
+            self._predict_arc(moved, dt, self.params.odometry_fraction)
+
     def _predict(self, command: Command, dt: float) -> None:
-        p = self.params
+        self._predict_arc(arc_increment(command, dt), dt, self.params.motion_fraction)
+
+    def _predict_arc(self, arc: Pose2D, dt: float, fraction: float) -> None:
         if self._track is not None:
-            self._track.predict(command, dt, self._object_q(dt, self.q_scale), p.motion_fraction)
+            self._track.predict(arc, dt, self._object_q(dt, self.q_scale), fraction)
         if self._candidate is not None:
-            self._candidate.predict(command, dt, self._candidate_q(dt), p.motion_fraction)
+            self._candidate.predict(arc, dt, self._candidate_q(dt), fraction)
 
     def update(self, measured: RelativePose, covariance: FloatArray | None = None) -> Verdict:
         with np.errstate(all="ignore"):  # absurd inputs (±1e300) give inf/NaN: handled below, not warned
@@ -370,17 +383,22 @@ class DelayedPoseFilter:
     def estimate(self) -> RelativePose | None:
         return self.filter.estimate
 
-    def step(self, measured: RelativePose, dt: float, covariance: FloatArray | None) -> Verdict:
-        """dt since the previous measurement: predict over it with the delayed commands, then update."""
+    def step(self, measured: RelativePose, dt: float, covariance: FloatArray | None,
+             moved: Pose2D | None = None) -> Verdict:
+        """dt since the previous measurement: predict over it with the motion the encoders measured
+        (`moved`, odometry.py) or, without it, the delayed commands; then update."""
         start, self._clock_s = self._clock_s - self.motion_delay_s, self._clock_s + dt
         end = self._clock_s - self.motion_delay_s
         while len(self._sent) > 1 and self._sent[1][0] <= start:
             self._sent.popleft()
-        pieces = self._pieces(start, end)
-        for piece, command in pieces:
-            self.filter.predict(command, piece)
-        if pieces:
-            self.filter.command_changed(pieces[0][1], pieces[-1][1])
+        if moved is not None:
+            self.filter.predict_measured(moved, dt)
+        else:
+            pieces = self._pieces(start, end)
+            for piece, command in pieces:
+                self.filter.predict(command, piece)
+            if pieces:
+                self.filter.command_changed(pieces[0][1], pieces[-1][1])
         return self.filter.update(measured, covariance)
 
     def sent(self, command: Command) -> None:

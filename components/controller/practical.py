@@ -87,7 +87,7 @@ from functools import cached_property
 from typing import NamedTuple
 
 from interfaces.chained import ChainedInput, ChainedState, chained_state_from_pose, command_from_chained_input
-from interfaces.frames import RelativePose, goal_in_current_camera, wrap_angle
+from interfaces.frames import Pose2D, RelativePose, goal_in_current_camera, wrap_angle
 
 from .adapters import strict_paper_controller
 from .base import (
@@ -257,7 +257,7 @@ class PracticalController:
     time since the previous step (the period the previous command was held).
     """
 
-    accepts_covariance = True  # step(pose, dt, covariance): the loop passes the estimator's
+    accepts_covariance = True  # step(pose, dt, covariance, moved): the loop passes the estimator's and the odometry
 
     def __init__(self, params: PracticalParameters = PracticalParameters()) -> None:
         self.params = params
@@ -305,8 +305,10 @@ class PracticalController:
 
     # --- the loop ----------------------------------------------------------------------
 
-    def step(self, pose: RelativePose, dt: float, covariance: object = None) -> Command:
-        """`covariance`: the estimator's 3×3 (θ, t_x, t_y) covariance, row-major (9 numbers), or None."""
+    def step(self, pose: RelativePose, dt: float, covariance: object = None, moved: Pose2D | None = None) -> Command:
+        """`covariance`: the estimator's 3×3 (θ, t_x, t_y) covariance, row-major (9 numbers), or None;
+        `moved`: the body's motion since the previous pose as the wheel odometry measured it, or None
+        (the filter then predicts with the commands it sent, `motion_delay_s` late)."""
         pose = validate_pose(pose)
         dt = validate_dt(dt)
         if self._strict is not None:
@@ -316,7 +318,7 @@ class PracticalController:
             return command
         self._phase_age_s += dt
         self._clock_s += dt
-        self.verdict = self._delayed.step(pose, dt, covariance_matrix(covariance))  # type: ignore[arg-type]
+        self.verdict = self._delayed.step(pose, dt, covariance_matrix(covariance), moved)  # type: ignore[arg-type]
         self._estimate = self._filter.estimate
         if self.verdict is Verdict.MOVED:
             self._backoff_spent = False  # a new goal: room to back off again

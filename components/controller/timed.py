@@ -248,7 +248,7 @@ class TimedController:
     since the previous step."""
 
     name = "timed"
-    accepts_covariance = True  # step(pose, dt, covariance): the loop passes the estimator's
+    accepts_covariance = True  # step(pose, dt, covariance, moved): the loop passes the estimator's and the odometry
 
     def __init__(self, params: TimedParameters = TimedParameters()) -> None:
         self.params = params
@@ -283,11 +283,13 @@ class TimedController:
 
     # --- the loop ----------------------------------------------------------------------
 
-    def step(self, pose: RelativePose, dt: float, covariance: object = None) -> Command:
-        """`covariance`: the estimator's 3×3 (θ, t_x, t_y) covariance, row-major (9 numbers), or None."""
+    def step(self, pose: RelativePose, dt: float, covariance: object = None, moved: Pose2D | None = None) -> Command:
+        """`covariance`: the estimator's 3×3 (θ, t_x, t_y) covariance, row-major (9 numbers), or None;
+        `moved`: the body's motion since the previous pose as the wheel odometry measured it, or None
+        (the filter then predicts with the commands it sent, `motion_delay_s` late)."""
         pose = validate_pose(pose)
         dt = validate_dt(dt)
-        self.verdict = self._delayed.step(pose, dt, covariance_matrix(covariance))  # type: ignore[arg-type]
+        self.verdict = self._delayed.step(pose, dt, covariance_matrix(covariance), moved)  # type: ignore[arg-type]
         self._estimate = self._delayed.estimate
         if self.verdict is Verdict.MOVED:
             self._fresh_approach = True  # a new goal: decide again whether there is room
