@@ -50,15 +50,17 @@ def _in_view(robot: Pose2D, bed: Pose2D) -> bool:
     return seen >= 0.15 * len(BED)  # the matcher needs a dozen matches, not the whole bed
 
 
-def _run(bed_at, seconds: float, start: Pose2D, seed: int = 0):
+def _run(bed_at, seconds: float, start: Pose2D, seed: int = 0, loop_sees_the_view: bool = False,
+         hidden: tuple[float, float] = (math.inf, math.inf)):
+    """`loop_sees_the_view`: the loop knows the taught points (it tells an occlusion from a move out of view)."""
     rng = np.random.default_rng(seed)
     loop = ControlLoop(PracticalController(PracticalParameters(view=_taught_view())), LoopTiming(),
-                       SearchParameters(), OBJECT_IN_GOAL)
+                       SearchParameters(), OBJECT_IN_GOAL, view=_taught_view() if loop_sees_the_view else None)
     robot, log = start, []
     for k in range(int(seconds / DT)):
         t = k * DT
         bed = bed_at(t)
-        visible = _in_view(robot, bed)
+        visible = _in_view(robot, bed) and not (hidden[0] <= t < hidden[1])
         true = relative_camera_pose(robot, bed.compose(GOAL_IN_OBJECT))
         measured = RelativePose(true.theta + rng.normal(0, 5e-4), true.t_x + rng.normal(0, 1e-3),
                                 true.t_y + rng.normal(0, 1e-3))
@@ -172,3 +174,34 @@ def test_backing_off_ends_at_the_perception_range_with_the_reason() -> None:
     assert phases[-1] is SearchPhase.FAILED and SearchPhase.BACKING_OFF in phases
     assert "perception range" in search.reason
     assert 0.38 <= search.backed_off <= 0.42  # 4.6 → 5.0 m, not the full metre
+
+
+def test_lost_in_plain_view_it_waits_longer_before_searching_and_a_long_occlusion_costs_no_search() -> None:
+    # Parked, the bed hidden for 4 s (a person in front of it): knowing the object was comfortably in view,
+    # the loop waits it out; without that knowledge it searches after wait_s and has to come back.
+    params = SearchParameters()
+
+    def bed_at(t: float) -> Pose2D:
+        return Pose2D(0.0, 0.0, 0.0)
+
+    hidden = (60.0, 64.0)
+    robot, log, loop = _run(bed_at, 90.0, START, loop_sees_the_view=True, hidden=hidden)
+    during = _modes([entry for entry in log if entry[0] >= 59.0])
+    assert during[:3] == [ControllerMode.PARKED, ControllerMode.LOST, ControllerMode.ACQUIRING], during
+    assert ControllerMode.SEARCHING not in during and during[-1] is ControllerMode.PARKED, during
+    assert loop.searches == 1 and loop.search is None  # the loss was one "search" that never left waiting
+    assert any("occluded" in entry[4] for entry in log if hidden[0] <= entry[0] < hidden[1])
+    assert _error(robot, Pose2D(0.0, 0.0, 0.0))[0] < 0.005
+    _, blind_log, _ = _run(bed_at, 90.0, START, loop_sees_the_view=False, hidden=hidden)
+    assert ControllerMode.SEARCHING in [entry[1] for entry in blind_log if entry[0] >= hidden[0]]
+    # Taken away in plain view: the search starts after occluded_wait_s, then fails within its bounds.
+
+    def gone(t: float) -> Pose2D:
+        return Pose2D(0.0, 0.0, 0.0) if t < 60.0 else Pose2D(60.0, 0.0, 0.0)
+
+    _, log, _ = _run(gone, 110.0, START, loop_sees_the_view=True)
+    lost_at = next(k for k, entry in enumerate(log) if entry[0] >= 60.0)
+    searching = [k for k in range(lost_at, len(log)) if log[k][1] is ControllerMode.SEARCHING]
+    assert params.occluded_wait_s - DT <= (searching[0] - lost_at) * DT <= params.occluded_wait_s + 2 * DT
+    assert _modes(log[lost_at:]) == [ControllerMode.LOST, ControllerMode.SEARCHING, ControllerMode.FAILED]
+    assert "waited 6.0 s" in log[-1][4]

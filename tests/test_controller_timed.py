@@ -194,3 +194,29 @@ def test_backing_off_for_room_never_takes_the_camera_beyond_the_perception_range
     assert unbounded > 1.95  # the bound below bites
     assert bounded < 1.85 + 0.02  # a frame's travel and the commands in flight
     assert run["park_s"] is not None and run["worst_object_bearing_deg"] < CAMERA_HALF_FOV_DEG
+
+
+@pytest.mark.parametrize("dwell", [0.0, 0.4])
+def test_parked_it_moves_again_only_after_the_pose_stayed_beyond_the_restart_thresholds_for_the_dwell(
+        dwell: float) -> None:
+    # At rest on the goal, then nudged: the camera drifts 12 mm sideways over 1 s and stays there.
+    params = TimedParameters(motion_delay_s=0.0, restart_dwell_s=dwell)
+    controller, dt = TimedController(params), 1.0 / 30.0
+    for _ in range(60):
+        controller.step(RelativePose(0.0, 0.0, 0.0), dt)
+    assert controller.phase is TimedPhase.PARKED
+    beyond_since, restarted_at = None, None
+    for k in range(90):
+        t = k * dt
+        offset = 0.012 * min(t / 1.0, 1.0)
+        command = controller.step(RelativePose(0.0, 0.0, offset), dt)
+        estimate = controller.estimate
+        assert estimate is not None
+        if beyond_since is None and math.hypot(estimate.t_x, estimate.t_y) > params.thresholds.goal_xy:
+            beyond_since = t
+        if controller.phase is not TimedPhase.PARKED:
+            restarted_at = t
+            break
+        assert command == (0.0, 0.0)
+    assert beyond_since is not None and restarted_at is not None
+    assert dwell - 1e-9 <= restarted_at - beyond_since <= dwell + 2 * dt

@@ -67,7 +67,7 @@ def recorded_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
                 recorder_pid = int(found.group(1))
                 break
             time.sleep(0.5)
-        assert recorder_pid is not None, log_path.read_text()[-3000:]
+        assert recorder_pid is not None, _why_it_ended(log_path.read_text())
         client = [sys.executable, "-m", "tests.foxglove_ws_client", f"ws://127.0.0.1:{port}", "--seconds", "6"]
         if "private network namespace" in log_path.read_text():
             # The run lives in its own network namespace: the client joins it, as a user would with
@@ -83,6 +83,13 @@ def recorded_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
             sim.terminate()
             sim.wait(timeout=30)
     return {"out": out, "live": live, "log": log_path.read_text()}
+
+
+def _why_it_ended(log: str) -> str:
+    """The launcher's lines and every error first (a component that exited early says why there), then the tail."""
+    telling = [line for line in log.splitlines()
+               if line.startswith("[launch") or "Error" in line or "ERROR" in line or "Traceback" in line]
+    return "\n".join(telling[-60:]) + "\n--- tail ---\n" + log[-2000:]
 
 
 def test_the_live_view_serves_images_and_transforms(recorded_run: dict[str, object]) -> None:

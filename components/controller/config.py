@@ -30,6 +30,8 @@ class SearchSection(Section, frozen=True):
 
     enabled: bool = True
     wait_s: Seconds = 1.0
+    # The wait when the object was comfortably in view when lost (an occluder, not a move out of view).
+    occluded_wait_s: Seconds = 6.0
     turn_rate_rad_s: Positive = 0.4
     max_turn_deg: Positive = 120.0
     backoff_speed_m_s: Positive = 0.15
@@ -66,7 +68,7 @@ def search_parameters(config: ControllerConfig):  # noqa: ANN201 - components.co
     from components.controller.search import SearchParameters
 
     s = config.search
-    return SearchParameters(enabled=s.enabled, wait_s=s.wait_s, turn_rate=s.turn_rate_rad_s,
+    return SearchParameters(enabled=s.enabled, wait_s=s.wait_s, occluded_wait_s=s.occluded_wait_s, turn_rate=s.turn_rate_rad_s,
                             max_turn=math.radians(s.max_turn_deg), backoff_speed=s.backoff_speed_m_s,
                             backoff_distance=s.backoff_distance_m, max_search_s=s.max_search_s,
                             max_object_distance=config.perception_range_m)
@@ -92,6 +94,11 @@ def object_in_goal(model_path: str, relative_to: str) -> tuple[float, float]:
 
     points = load_model(resolve_model(model_path, relative_to)).points()
     return (float(np.median(points[:, 0])), -float(np.median(points[:, 1])))
+
+
+def view_model_for(model_path: str):  # noqa: ANN201 - a components.controller.view.ViewModel, or None
+    """The taught model's view (view.py), None without a model (the search then cannot tell an occlusion)."""
+    return _view_model(model_path) if model_path else None
 
 
 def _view_model(model_path: str):  # noqa: ANN202 - a components.controller.view.ViewModel

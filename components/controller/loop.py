@@ -45,6 +45,7 @@ from components.controller.base import STOP, Command, Controller, ControllerInpu
 from components.controller.kinematics import integrate_unicycle
 from components.controller.odometry import OdometryHistory, OdometrySample
 from components.controller.search import Search, SearchParameters, SearchPhase
+from components.controller.view import ViewModel
 from interfaces.frames import Pose2D, RelativePose
 from interfaces.messages import ControllerMode
 
@@ -100,8 +101,10 @@ ODOMETRY_CLOCK_TOLERANCE_S = 0.25
 
 class ControlLoop:
     def __init__(self, law: Controller, timing: LoopTiming = LoopTiming(),
-                 search: SearchParameters | None = None, object_in_goal: tuple[float, float] = (1.5, 0.0)) -> None:
+                 search: SearchParameters | None = None, object_in_goal: tuple[float, float] = (1.5, 0.0),
+                 view: ViewModel | None = None) -> None:
         self.law = law
+        self.view = view  # the taught points and the image: was the object in view when it was lost?
         self.timing = timing
         self.search_params = search
         self.object_in_goal = object_in_goal
@@ -227,7 +230,8 @@ class ControlLoop:
         if self.search_params is None or not self.search_params.enabled or self._sighting is None:
             return self._hold_still(ControllerMode.LOST, reason, sample.camera_stamp_ns)
         if self.search is None:
-            self.search = Search(self.search_params, self._sighting, self.object_in_goal, now_s)
+            in_view = None if self.view is None else self.view.fraction(self._sighting)
+            self.search = Search(self.search_params, self._sighting, self.object_in_goal, now_s, in_view)
             self.searches += 1
         step = self.search.step(now_s, self._moved_since_sighting(now_s))
         self._interrupted = True

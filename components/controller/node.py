@@ -19,6 +19,7 @@ from components.controller.config import (
     object_in_goal,
     resolve_model,
     search_parameters,
+    view_model_for,
 )
 from components.controller.loop import ControlLoop, LoopTiming, PoseSample
 from interfaces.chained import chained_state_from_pose
@@ -41,13 +42,16 @@ def run_controller(config_path: Path, settings: ZenohSettings) -> int:
     config = load_toml_config(config_path, ControllerConfig)
     try:
         check(config)
-        law = build_law(config, resolve_model(config.model, str(config_path)))
+        model_path = resolve_model(config.model, str(config_path))
+        law = build_law(config, model_path)
         search = search_parameters(config)
         object_centre = object_in_goal(config.model, str(config_path))
+        view = view_model_for(model_path)
     except (ValueError, OSError) as error:
         raise ConfigError(f"{config_path}: {error}") from None
     loop = ControlLoop(law, LoopTiming(max_pose_age_s=config.max_pose_age_s, nominal_dt_s=config.nominal_dt_s,
-                                       max_dt_s=config.max_dt_s), search=search, object_in_goal=object_centre)
+                                       max_dt_s=config.max_dt_s), search=search, object_in_goal=object_centre,
+                       view=view)
     lock = threading.Lock()
     pose_arrived = threading.Event()
     last_pose = RelativePose(0.0, 0.0, 0.0)

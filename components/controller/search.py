@@ -5,7 +5,14 @@ moved since it was last seen (wheel odometry from the motor driver, or the loop'
 reckoning of the commands it sent).  Where the object was comes from the last pose acted
 on and the object's centre in the goal camera's frame (the taught model's points).
 
-1. WAITING, `wait_s`: stopped.  Most losses are a passing occlusion.
+1. WAITING, `wait_s`: stopped.  Most losses are a passing occlusion.  When the object was
+   comfortably in view at its last sighting (at least `in_view_fraction` of its taught points inside
+   the image with a margin, view.py), nothing took it out of the view but something in front of it
+   or its removal: turning and backing off cannot see past an occluder, and the way back costs a
+   re-approach (the suite's seed 0 backed off 0.9 m during a 7 s occlusion of a bed it was parking
+   at, then spent 3.8 s coming back), so the wait is `occluded_wait_s`.  A bed pushed out of the
+   view leaves it edge first: its last sighting is partly outside, and the search starts after
+   `wait_s`.
 2. TURNING: on the spot towards the bearing of the last sighting, at most `max_turn`.
    The object is most likely still there (an occlusion that lasts) or near it (pushed
    out of the narrow view), and the camera sees ±31° around its axis.
@@ -41,6 +48,8 @@ class SearchPhase(enum.Enum):
 class SearchParameters:
     enabled: bool = True
     wait_s: float = 1.0
+    occluded_wait_s: float = 6.0  # the wait when the object was comfortably in view at its last sighting
+    in_view_fraction: float = 0.8
     turn_rate: float = 0.4  # [rad/s]
     turn_gain: float = 1.5  # ω = gain·bearing, up to turn_rate
     max_turn: float = math.radians(120.0)
@@ -53,7 +62,8 @@ class SearchParameters:
     def __post_init__(self) -> None:
         values = (self.turn_rate, self.turn_gain, self.max_turn, self.aligned, self.backoff_speed, self.max_search_s,
                   self.max_object_distance)
-        if not (all(v > 0 and math.isfinite(v) for v in values) and self.wait_s >= 0 and self.backoff_distance >= 0):
+        if not (all(v > 0 and math.isfinite(v) for v in values) and self.wait_s >= 0 and self.backoff_distance >= 0
+                and self.occluded_wait_s >= 0 and 0.0 < self.in_view_fraction <= 1.0):
             raise ValueError(f"search: rates, gains, angles and times must be positive and finite: {self}")
 
 
@@ -66,11 +76,14 @@ class SearchStep:
 
 class Search:
     """One search, from the loss on.  `object_in_goal`: the object's centre (x forward, y left) [m] in
-    the goal camera's planar frame."""
+    the goal camera's planar frame; `in_view_at_loss`: the fraction of the object's taught points that were
+    inside the image at the last sighting (None: not known)."""
 
     def __init__(self, params: SearchParameters, last_pose: RelativePose, object_in_goal: tuple[float, float],
-                 started_s: float) -> None:
+                 started_s: float, in_view_at_loss: float | None = None) -> None:
         self.params = params
+        self.occluded = in_view_at_loss is not None and in_view_at_loss >= params.in_view_fraction
+        self.wait_s = params.occluded_wait_s if self.occluded else params.wait_s
         goal = goal_in_current_camera(last_pose)
         c, s = math.cos(goal.yaw), math.sin(goal.yaw)
         ox, oy = object_in_goal
@@ -103,8 +116,9 @@ class Search:
             return self._fail(f"search took longer than {p.max_search_s:.0f} s")
         bearing = self.bearing(moved)
         if self.phase is SearchPhase.WAITING:
-            if elapsed < p.wait_s:
-                return SearchStep(STOP, self.phase, f"object lost {elapsed:.1f} s ago; waiting")
+            if elapsed < self.wait_s:
+                why = "in view when lost: occluded? " if self.occluded else ""
+                return SearchStep(STOP, self.phase, f"object lost {elapsed:.1f} s ago; {why}waiting")
             self.phase, self._turn_start = SearchPhase.TURNING, moved.yaw
         if self.phase is SearchPhase.TURNING:
             assert self._turn_start is not None
@@ -127,6 +141,6 @@ class Search:
 
     def _fail(self, why: str) -> SearchStep:
         self.phase = SearchPhase.FAILED
-        self.reason = (f"object not found: {why} (waited {self.params.wait_s:.1f} s, turned "
+        self.reason = (f"object not found: {why} (waited {self.wait_s:.1f} s, turned "
                        f"{math.degrees(self.turned):.0f}°, backed off {self.backed_off:.2f} m)")
         return SearchStep(STOP, self.phase, self.reason)

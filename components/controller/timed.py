@@ -43,7 +43,7 @@ towards the object, y to the left, heading φ; the goal at the origin):
    (turn–drive–turn in the small); the final rotation on the spot once the position is
    within the zero threshold (`park_xy`, or 3σ of the filtered pose if larger),
    rest-to-rest and never overshooting; parked within the thresholds, restarted beyond
-   `restart_factor` times them.
+   `restart_factor` times them for `restart_dwell_s` (at once when the filter says the object moved).
 5. Room: at the start of an approach (after a reset, a park or a jump of the pose),
    if the robot, heading as steeply towards the axis as the view allows, would meet the
    axis less than `backoff_enter_slack` behind the goal (counting `slack_object_weight`
@@ -166,6 +166,11 @@ class TimedParameters:
     noise_xy: float = 0.002
     noise_theta: float = math.radians(0.05)
     restart_factor: float = 2.0
+    # Parked, the pose must stay beyond the restart thresholds this long before the robot moves again: the
+    # filtered pose of a robot at rest still crosses them for a frame or two (the suite's seed 4 went
+    # parked → in Γ → final rotation → parked three times in 0.5 s), a moved bed stays beyond them (and
+    # the filter's MOVED restarts at once).
+    restart_dwell_s: float = 0.4
     filter: FilterParameters | None = None  # None: pose_filter's defaults with noise_xy / noise_theta
     # The taught points and the image (view.py): a command about to take them out of the image is reshaped.
     view_model: ViewModel | None = None
@@ -196,8 +201,10 @@ class TimedParameters:
             raise ValueError("braking_fraction must be in (0, 1]")
         if self.view_half_angle >= math.pi / 2:
             raise ValueError("view_half_angle must be below 90°")
-        if not (0.0 <= self.motion_delay_s <= 2.0 and self.steer_min_distance >= 0 and self.restart_factor >= 1.0):
-            raise ValueError("motion_delay_s in [0, 2] s, steer_min_distance ≥ 0, restart_factor ≥ 1")
+        if not (0.0 <= self.motion_delay_s <= 2.0 and self.steer_min_distance >= 0 and self.restart_factor >= 1.0
+                and 0.0 <= self.restart_dwell_s < math.inf):
+            raise ValueError("motion_delay_s in [0, 2] s, steer_min_distance ≥ 0, restart_factor ≥ 1, "
+                             "restart_dwell_s ≥ 0 and finite")
         if self.noise_xy < 0 or self.noise_theta < 0:
             raise ValueError("noise levels must be ≥ 0")
         if not self.backoff_exit_slack > self.backoff_enter_slack:
@@ -266,6 +273,7 @@ class TimedController:
         self._reapproaches = 0  # since the last park or reset
         self._driving_straight = False
         self._fresh_approach = True
+        self._beyond_parked_s = 0.0  # how long the parked robot's pose has been beyond the restart thresholds
         self.detail = ""
 
     @property
@@ -293,6 +301,7 @@ class TimedController:
         self._estimate = self._delayed.estimate
         if self.verdict is Verdict.MOVED:
             self._fresh_approach = True  # a new goal: decide again whether there is room
+            self._beyond_parked_s = math.inf  # and no dwell before leaving the old one
             self._backoff_spent = False
             # Not a reason to forget the re-approaches: the filter can take the robot's own reversing and
             # turning for a small move, and the same short re-approach then repeated for 70 s (bed_pushed).
@@ -354,6 +363,10 @@ class TimedController:
 
         if phase is TimedPhase.PARKED:
             if position <= t.goal_xy and heading <= t.goal_theta:
+                self._beyond_parked_s = 0.0
+                return self._enter(TimedPhase.PARKED, STOP)
+            self._beyond_parked_s += dt
+            if self._beyond_parked_s < p.restart_dwell_s:
                 return self._enter(TimedPhase.PARKED, STOP)
         elif heading <= t.zero_theta and (
             position <= t.zero_xy or (phase is TimedPhase.FINAL_ROTATION and position <= t.goal_xy)
@@ -510,6 +523,8 @@ class TimedController:
     def _enter(self, phase: TimedPhase, command: Command) -> Command:
         if phase is TimedPhase.PARKED:
             self._reapproaches = 0
+            if self._phase is not TimedPhase.PARKED:
+                self._beyond_parked_s = 0.0
         self._phase = phase
         self.detail = phase.value
         return command
