@@ -38,9 +38,13 @@ towards the object, y to the left, heading φ; the goal at the origin):
    stays within what the heading loop follows; ω = k·(heading error), capped the same
    way, k = min(k_heading, heading_delay_margin/(motion_delay_s + dt)).  Backwards
    when the goal is behind the camera (the robot is past it).
-4. Terminal branches: in the last `steer_min_distance` the robot aims on the spot while
-   the sideways miss is more than half the zero threshold, then drives straight
-   (turn–drive–turn in the small); the final rotation on the spot once the position is
+4. Terminal branches: in the last `steer_min_distance` (0.45 m) the robot aims on the spot
+   while the sideways miss is more than half the zero threshold, then drives straight
+   (turn–drive–turn in the small: pursuing the goal point from close in arrives at twice its
+   bearing, which the view cannot allow from 0.3 m behind and 0.1 m aside, and the law
+   re-approached twice, 8.8 s in `objservo bench parking`'s loop, 3.5 s this way); a miss within
+   what a parked robot tolerates (`restart_factor`·`park_xy`) that no view-keeping aim can fix is
+   accepted and the robot turns onto the heading where it stands; the final rotation on the spot once the position is
    within the zero threshold (`park_xy`, or 3σ of the filtered pose if larger),
    rest-to-rest and never overshooting; parked within the thresholds, restarted beyond
    `restart_factor` times them for `restart_dwell_s` (at once when the filter says the object moved).
@@ -152,7 +156,7 @@ class TimedParameters:
     pursuit_margin: float = 0.5
     carrot_fraction: float = 0.5
     carrot_min: float = 0.35
-    steer_min_distance: float = 0.05
+    steer_min_distance: float = 0.45
     aim_max: float = math.radians(30.0)
     aim_view_slack: float = math.radians(5.0)
     reapproach_min: float = 0.15
@@ -374,9 +378,7 @@ class TimedController:
             return self._enter(TimedPhase.PARKED, STOP)
 
         if position <= t.zero_xy or (phase is TimedPhase.FINAL_ROTATION and position <= t.goal_xy):
-            decel = p.braking_fraction * p.alpha_max
-            omega = rest_to_rest_rate(-wrap_angle(pose.theta), dt, p.omega_max, decel, p.settle_periods)
-            return self._enter(TimedPhase.FINAL_ROTATION, Command(0.0, omega))
+            return self._final_rotation(pose, dt)
 
         along = -robot.x  # distance behind the goal on its axis
         carrot_x = min(0.0, robot.x + max(p.carrot_min, p.carrot_fraction * max(along, 0.0)))
@@ -404,6 +406,11 @@ class TimedController:
                                           p.braking_fraction * p.alpha_max, p.settle_periods)  # fmt: skip
                 return self._enter(TimedPhase.REAPPROACH, Command(-speed, omega))
         beside = abs(pose.t_y) > t.zero_xy and abs(pose.t_x) * math.tan(p.aim_max) < abs(pose.t_y)
+        if closing_in and beside and position <= t.goal_xy:
+            # On the goal but a few millimetres to its side, within what a parked robot tolerates before it
+            # moves again: a re-approach for that cost 3 s in the suite (seed 18, after a push straight
+            # back); turn onto the heading where it stands.
+            return self._final_rotation(pose, dt)
         if closing_in and beside:
             # Level with the goal but to its side (the view's edge kept it from turning in, or the object
             # moved): no turn on the spot fixes that.  Back up, turning onto the goal's heading, and come in
@@ -412,25 +419,34 @@ class TimedController:
             self._driving_straight = False
             return self._enter(TimedPhase.REAPPROACH, STOP)
         if position < p.steer_min_distance and closing_in:
-            # The last centimetres, turn–drive–turn in the small: a pursuit this close needs a heading loop
-            # faster than v/d, so aim on the spot while the sideways miss is more than half the tolerance,
-            # then drive straight (the bearing's noise here is σ/d, a fraction of a degree at 2 cm).
+            # The last stretch, turn–drive–turn in the small: a pursuit this close needs a heading loop
+            # faster than v/d and arrives at twice the bearing, so aim on the spot while the sideways miss is
+            # more than half the tolerance, then drive straight (the bearing's noise is σ/d: 0.1° at 0.45 m
+            # with the filtered σ ≈ 1 mm).
             aligned = abs(pose.t_y) <= (t.zero_xy if phase is TimedPhase.CLOSING_IN and self._driving_straight
                                         else 0.5 * t.zero_xy)
             self._driving_straight = aligned
+            bearing = math.atan2(-pose.t_y, pose.t_x)
+            aim = bearing if pose.t_x >= 0.0 else wrap_angle(bearing - math.pi)
             if not aligned:
-                bearing = math.atan2(-pose.t_y, pose.t_x)
-                aim = bearing if pose.t_x >= 0.0 else wrap_angle(bearing - math.pi)
                 if p.view:
                     to_object = math.atan2(-robot.y, p.object_distance - robot.x)
                     cone = p.view_half_angle + p.aim_view_slack  # turning on the spot moves the object least
-                    allowed = min(max(robot.yaw + aim, to_object - cone), to_object + cone)
-                    if abs(allowed - (robot.yaw + aim)) > 1e-9:  # the aim would turn the object out of view
+                    heading = robot.yaw + aim
+                    # In view here, and at the goal, where the robot arrives with this heading and the object
+                    # is straight ahead of the goal's axis (from 0.34 m aside an aim of 34° was in view where
+                    # it was decided and took the object to the image's edge at the goal).
+                    if abs(wrap_angle(heading - to_object)) > cone or abs(wrap_angle(heading)) > cone:
+                        if position <= t.goal_xy:  # within what a parked robot tolerates: as above
+                            return self._final_rotation(pose, dt)
                         self._reapproach_left_m = self._reapproach_distance(abs(pose.t_y))
                         return self._enter(TimedPhase.REAPPROACH, STOP)
                 omega = rest_to_rest_rate(aim, dt, p.omega_max, p.braking_fraction * p.alpha_max, p.settle_periods)
                 return self._enter(TimedPhase.CLOSING_IN, Command(0.0, omega))
-            heading_error = 0.0
+            # Straight at the point, its bearing held near zero on the way (the aim's own turn goes on for the
+            # loop's delay after it is called off: over 0.4 m uncorrected that missed by 5 mm); in the last
+            # centimetres the bearing is mostly noise, and is left alone.
+            heading_error = aim if position > 2.0 * t.goal_xy else 0.0
             distance = pose.t_x
             pursuing = False  # straight ahead: no pursued bearing to outpace
         else:
@@ -447,6 +463,13 @@ class TimedController:
         omega = rest_to_rest_rate(heading_error, dt, min(p.omega_max, k_heading * abs(heading_error)),
                                   p.braking_fraction * p.alpha_max, p.settle_periods)  # fmt: skip
         return self._enter(TimedPhase.CLOSING_IN if closing_in else TimedPhase.APPROACHING, Command(speed, omega))
+
+    def _final_rotation(self, pose: RelativePose, dt: float) -> Command:
+        """On the spot onto the goal's heading, rest to rest."""
+        p = self.params
+        decel = p.braking_fraction * p.alpha_max
+        omega = rest_to_rest_rate(-wrap_angle(pose.theta), dt, p.omega_max, decel, p.settle_periods)
+        return self._enter(TimedPhase.FINAL_ROTATION, Command(0.0, omega))
 
     def _reapproach_distance(self, miss: float) -> float:
         """How far to reverse before coming in again: `reapproach_factor` times the sideways miss, doubled
