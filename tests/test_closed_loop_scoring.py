@@ -165,3 +165,20 @@ def test_the_reference_time_is_turn_drive_turn_from_the_start_and_the_ratio_coun
     summary = score.summary("test")
     assert summary["reference_time_s"] == pytest.approx(5.4)
     assert summary["time_to_park_over_reference"] == pytest.approx(2.0, abs=0.05)
+
+
+def test_the_acted_on_error_with_the_object_standing_leaves_out_the_second_after_each_move() -> None:
+    # Pushed from frame 30 to 60 (y 0 → 0.3 m); the acted-on pose lags the truth by 5 cm while the bed
+    # moves and for 10 frames after, then agrees to 1 mm.
+    score = RunScore()
+    for i in range(150):
+        object_y = 0.0 if i < 30 else min(0.3, 0.01 * (i - 30))
+        score.add_truth(truth(i, 0.0, 0.002, object_y=object_y))
+        score.add_acted_pose(pose(i, 0.002 + (0.05 if 31 <= i < 70 else 0.001)))
+    summary = score.summary("test")
+    assert summary["acted_on_error"]["position_mm_max"] == pytest.approx(50.0)
+    still = summary["acted_on_error_object_still"]
+    # Frames 0-30 (the first move is at frame 31) and those more than 1 s (30 frames) after the last, at
+    # frame 60: 31 + 59.
+    assert still["samples"] == 31 + (150 - 91)
+    assert still["position_mm_max"] == pytest.approx(1.0)

@@ -91,11 +91,21 @@ class RunScore:
     worst_acted: list[dict[str, float]] = field(default_factory=list)
     acted_errors_near: list[tuple[float, float]] = field(default_factory=list)  # within near_goal_m of the goal
     near_goal_m: float = 0.5
+    # The object standing: no move in the last still_after_s (a filter that follows a push lags it by design,
+    # pose_filter.py: the acted-on pose of a moving bed is late, not wrong).
+    acted_errors_still: list[tuple[float, float]] = field(default_factory=list)
+    still_after_s: float = 1.0
+    _object_moved_ns: int | None = None
 
     def add_truth(self, truth: GroundTruth) -> None:
         stamp = truth.header.stamp_ns
         if self._t0_ns is None:
             self._t0_ns = stamp
+        if self.samples:
+            last = self.samples[-1]
+            if abs(truth.object.x - last.object_x) + abs(truth.object.y - last.object_y) + \
+                    abs(truth.object.yaw - last.object_yaw) > 1e-9:
+                self._object_moved_ns = stamp
         self._recent_frames[stamp] = truth
         if len(self._recent_frames) > 4096:  # a pose or a command derives from a recent frame
             for old in sorted(self._recent_frames)[:1024]:
@@ -126,6 +136,9 @@ class RunScore:
             self.acted_errors.append((position, heading))
             if math.hypot(truth.t_x, truth.t_y) <= self.near_goal_m:
                 self.acted_errors_near.append((position, heading))
+            stamp = pose.header.source_stamp_ns
+            if self._object_moved_ns is None or stamp - self._object_moved_ns > self.still_after_s * 1e9:
+                self.acted_errors_still.append((position, heading))
             if len(self.worst_acted) < 5 or position > self.worst_acted[-1]["position_mm"] * 1e-3:
                 t_s = 0.0 if self._t0_ns is None else (pose.header.source_stamp_ns - self._t0_ns) * 1e-9
                 self.worst_acted.append({"t_s": round(t_s, 3), "position_mm": position * 1e3,
@@ -393,6 +406,8 @@ class RunScore:
             "estimate_error": self.estimate_error_summary(),
             "acted_on_error": {**self._error_summary(self.acted_errors), "worst": self.worst_acted},
             "acted_on_error_near_goal": {**self._error_summary(self.acted_errors_near), "within_m": self.near_goal_m},
+            "acted_on_error_object_still": {**self._error_summary(self.acted_errors_still),
+                                            "still_after_s": self.still_after_s},
             "mode_changes": self.mode_changes(),
             "mode_changes_outside_events": self.mode_changes_outside_events(),
             "modes": [{"t_s": round(t, 3), "mode": mode, "detail": detail} for t, mode, detail in self.mode_log[-50:]],

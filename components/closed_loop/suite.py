@@ -101,6 +101,7 @@ def _percentile(values: list[float], q: float) -> float | None:
 def run_record(seed: int, summary: dict[str, Any], options: SuiteOptions) -> dict[str, Any]:
     acted = summary.get("acted_on_error") or {}
     near = summary.get("acted_on_error_near_goal") or {}
+    still = summary.get("acted_on_error_object_still") or {}
     position, heading = summary.get("final_position_error_m"), summary.get("final_heading_error_deg")
     success = bool(summary.get("converged") and position is not None and heading is not None
                    and position <= options.position_m and heading <= options.heading_deg)
@@ -120,6 +121,10 @@ def run_record(seed: int, summary: dict[str, Any], options: SuiteOptions) -> dic
             "acted_near_position_mm_max": near.get("position_mm_max"),
             "acted_near_heading_deg_p99": near.get("heading_deg_p99"),
             "acted_near_heading_deg_max": near.get("heading_deg_max"),
+            "acted_still_position_mm_p99": still.get("position_mm_p99"),
+            "acted_still_position_mm_max": still.get("position_mm_max"),
+            "acted_still_heading_deg_p99": still.get("heading_deg_p99"),
+            "acted_still_heading_deg_max": still.get("heading_deg_max"),
             "estimate_position_mm_p99": (summary.get("estimate_error") or {}).get("position_mm_p99"),
             "estimate_position_mm_max": (summary.get("estimate_error") or {}).get("position_mm_max"),
             "mode_changes": summary.get("mode_changes"),
@@ -154,6 +159,18 @@ def aggregate(records: list[dict[str, Any]]) -> dict[str, Any]:
         "acted_near_heading_deg_p99_worst_run": max(values("acted_near_heading_deg_p99"), default=None),
         "acted_near_heading_deg_max": max(values("acted_near_heading_deg_max"), default=None),
         "acted_near_runs": len(values("acted_near_position_mm_max")),
+        # The object standing (no move in the last second): how many runs meet the robust-parking issue's
+        # bounds on the acted-on pose (p99 ≤ 10 mm / 0.3°, worst ≤ 30 mm / 1°).
+        "acted_still_runs": len(values("acted_still_position_mm_p99")),
+        "acted_still_position_mm_p99_worst_run": max(values("acted_still_position_mm_p99"), default=None),
+        "acted_still_position_mm_max": max(values("acted_still_position_mm_max"), default=None),
+        "acted_still_heading_deg_max": max(values("acted_still_heading_deg_max"), default=None),
+        "acted_still_runs_p99_within": sum(1 for r in records if r["acted_still_position_mm_p99"] is not None
+                                           and r["acted_still_position_mm_p99"] <= 10.0
+                                           and r["acted_still_heading_deg_p99"] <= 0.3),
+        "acted_still_runs_max_within": sum(1 for r in records if r["acted_still_position_mm_max"] is not None
+                                           and r["acted_still_position_mm_max"] <= 30.0
+                                           and r["acted_still_heading_deg_max"] <= 1.0),
         "estimate_position_mm_p99_worst_run": max(values("estimate_position_mm_p99"), default=None),
         "estimate_position_mm_max": max(values("estimate_position_mm_max"), default=None),
         "mode_changes_mean": float(np.mean(values("mode_changes"))) if values("mode_changes") else None,
@@ -194,6 +211,14 @@ def markdown_table(per_law: dict[str, dict[str, Any]]) -> str:
             f"{_fmt(a['mode_changes_mean'])} / "
             f"{_fmt(a['mode_changes_outside_events_max'], 0)} | {_fmt(a['object_in_view_fraction_min'], 2)} | "
             f"{a['searches']} |")
+    lines.append("")
+    for law, a in per_law.items():
+        lines.append(f"- {LAW_LABELS.get(law, law)}, the object standing (no move in the last second): acted-on "
+                     f"p99 ≤ 10 mm and ≤ 0.3° in {a.get('acted_still_runs_p99_within')} of "
+                     f"{a.get('acted_still_runs')} runs, worst ≤ 30 mm and ≤ 1° in "
+                     f"{a.get('acted_still_runs_max_within')} (worst run p99 "
+                     f"{_fmt(a.get('acted_still_position_mm_p99_worst_run'))} mm, max "
+                     f"{_fmt(a.get('acted_still_position_mm_max'))} mm / {_fmt(a.get('acted_still_heading_deg_max'), 2)}°)")
     failures = [(law, f) for law, a in per_law.items() for f in a["failures"]]
     if failures:
         lines.append("")
