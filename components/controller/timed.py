@@ -157,6 +157,9 @@ class TimedParameters:
     carrot_fraction: float = 0.5
     carrot_min: float = 0.35
     steer_min_distance: float = 0.45
+    # Closer than this a pursuit cannot keep up (its bearing turns at v·sin e/d): an aim that would lose the
+    # view is replaced by a re-approach; farther, by the pursuit (which turns while it drives).
+    pursuit_min_distance: float = 0.05
     aim_max: float = math.radians(30.0)
     aim_view_slack: float = math.radians(5.0)
     reapproach_min: float = 0.15
@@ -205,7 +208,8 @@ class TimedParameters:
             raise ValueError("braking_fraction must be in (0, 1]")
         if self.view_half_angle >= math.pi / 2:
             raise ValueError("view_half_angle must be below 90°")
-        if not (0.0 <= self.motion_delay_s <= 2.0 and self.steer_min_distance >= 0 and self.restart_factor >= 1.0
+        if not (0.0 <= self.motion_delay_s <= 2.0 and self.steer_min_distance >= 0 and self.pursuit_min_distance >= 0
+                and self.restart_factor >= 1.0
                 and 0.0 <= self.restart_dwell_s < math.inf):
             raise ValueError("motion_delay_s in [0, 2] s, steer_min_distance ≥ 0, restart_factor ≥ 1, "
                              "restart_dwell_s ≥ 0 and finite")
@@ -418,38 +422,18 @@ class TimedController:
             self._reapproach_left_m = self._reapproach_distance(abs(pose.t_y))
             self._driving_straight = False
             return self._enter(TimedPhase.REAPPROACH, STOP)
-        if position < p.steer_min_distance and closing_in:
-            # The last stretch, turn–drive–turn in the small: a pursuit this close needs a heading loop
-            # faster than v/d and arrives at twice the bearing, so aim on the spot while the sideways miss is
-            # more than half the tolerance, then drive straight (the bearing's noise is σ/d: 0.1° at 0.45 m
-            # with the filtered σ ≈ 1 mm).
-            aligned = abs(pose.t_y) <= (t.zero_xy if phase is TimedPhase.CLOSING_IN and self._driving_straight
-                                        else 0.5 * t.zero_xy)
-            self._driving_straight = aligned
-            bearing = math.atan2(-pose.t_y, pose.t_x)
-            aim = bearing if pose.t_x >= 0.0 else wrap_angle(bearing - math.pi)
-            if not aligned:
-                if p.view:
-                    to_object = math.atan2(-robot.y, p.object_distance - robot.x)
-                    cone = p.view_half_angle + p.aim_view_slack  # turning on the spot moves the object least
-                    heading = robot.yaw + aim
-                    # In view here, and at the goal, where the robot arrives with this heading and the object
-                    # is straight ahead of the goal's axis (from 0.34 m aside an aim of 34° was in view where
-                    # it was decided and took the object to the image's edge at the goal).
-                    if abs(wrap_angle(heading - to_object)) > cone or abs(wrap_angle(heading)) > cone:
-                        if position <= t.goal_xy:  # within what a parked robot tolerates: as above
-                            return self._final_rotation(pose, dt)
-                        self._reapproach_left_m = self._reapproach_distance(abs(pose.t_y))
-                        return self._enter(TimedPhase.REAPPROACH, STOP)
-                omega = rest_to_rest_rate(aim, dt, p.omega_max, p.braking_fraction * p.alpha_max, p.settle_periods)
-                return self._enter(TimedPhase.CLOSING_IN, Command(0.0, omega))
+        steer = self._small_steer(pose, robot, position, closing_in, dt) if position < p.steer_min_distance else None
+        if isinstance(steer, Command):
+            return steer
+        if steer is not None:
             # Straight at the point, its bearing held near zero on the way (the aim's own turn goes on for the
             # loop's delay after it is called off: over 0.4 m uncorrected that missed by 5 mm); in the last
             # centimetres the bearing is mostly noise, and is left alone.
-            heading_error = aim if position > 2.0 * t.goal_xy else 0.0
+            heading_error = steer if position > 2.0 * t.goal_xy else 0.0
             distance = pose.t_x
             pursuing = False  # straight ahead: no pursued bearing to outpace
         else:
+            self._driving_straight = False
             distance = position if forwards else -position
             pursuing = closing_in
 
@@ -463,6 +447,43 @@ class TimedController:
         omega = rest_to_rest_rate(heading_error, dt, min(p.omega_max, k_heading * abs(heading_error)),
                                   p.braking_fraction * p.alpha_max, p.settle_periods)  # fmt: skip
         return self._enter(TimedPhase.CLOSING_IN if closing_in else TimedPhase.APPROACHING, Command(speed, omega))
+
+    def _small_steer(self, pose: RelativePose, robot: Pose2D, position: float, closing_in: bool,
+                     dt: float) -> Command | float | None:
+        """The last stretch (`steer_min_distance`), turn–drive–turn in the small: a pursuit this close needs a
+        heading loop faster than v/d and arrives at twice the bearing, so aim on the spot while the sideways
+        miss is more than half the tolerance, then drive straight (the bearing's noise is σ/d: 0.1° at 0.45 m
+        with the filtered σ ≈ 1 mm).  Returns the command when aiming (or giving up on aiming), the heading
+        error to hold when driving straight, or None where the aim cannot keep the object in view and a
+        pursuit still can (farther than `pursuit_min_distance`): the pursuit turns while it drives."""
+        p, t = self.params, self.params.thresholds
+        if not closing_in:
+            return None
+        aligned = abs(pose.t_y) <= (t.zero_xy if self._phase is TimedPhase.CLOSING_IN and self._driving_straight
+                                    else 0.5 * t.zero_xy)
+        bearing = math.atan2(-pose.t_y, pose.t_x)
+        aim = bearing if pose.t_x >= 0.0 else wrap_angle(bearing - math.pi)
+        if aligned:
+            self._driving_straight = True
+            return aim
+        if p.view:
+            to_object = math.atan2(-robot.y, p.object_distance - robot.x)
+            cone = p.view_half_angle + p.aim_view_slack  # turning on the spot moves the object least
+            heading = robot.yaw + aim
+            # In view here, and at the goal, where the robot arrives with this heading and the object is
+            # straight ahead of the goal's axis (from 0.34 m aside an aim of 34° was in view where it was
+            # decided and took the object to the image's edge at the goal).
+            if abs(wrap_angle(heading - to_object)) > cone or abs(wrap_angle(heading)) > cone:
+                if position >= p.pursuit_min_distance:
+                    return None
+                if position <= t.goal_xy:  # within what a parked robot tolerates: as above
+                    return self._final_rotation(pose, dt)
+                self._driving_straight = False
+                self._reapproach_left_m = self._reapproach_distance(abs(pose.t_y))
+                return self._enter(TimedPhase.REAPPROACH, STOP)
+        self._driving_straight = False
+        omega = rest_to_rest_rate(aim, dt, p.omega_max, p.braking_fraction * p.alpha_max, p.settle_periods)
+        return self._enter(TimedPhase.CLOSING_IN, Command(0.0, omega))
 
     def _final_rotation(self, pose: RelativePose, dt: float) -> Command:
         """On the spot onto the goal's heading, rest to rest."""
