@@ -220,3 +220,42 @@ def test_parked_it_moves_again_only_after_the_pose_stayed_beyond_the_restart_thr
         assert command == (0.0, 0.0)
     assert beyond_since is not None and restarted_at is not None
     assert dwell - 1e-9 <= restarted_at - beyond_since <= dwell + 2 * dt
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_parked_it_waits_while_the_object_is_being_moved_and_then_parks_at_the_new_goal(hold: bool) -> None:
+    # Parked; the bed is pushed 0.3 m sideways and turned 10° over 3 s (smoothstep, as the simulator eases
+    # its keyframes), the robot at rest meanwhile unless it does not wait.
+    params = TimedParameters(motion_delay_s=0.0, max_moving_hold_s=8.0 if hold else 0.0)
+    controller, dt = TimedController(params), 1.0 / 30.0
+    rng = np.random.default_rng(4)
+    old_goal, new_goal = Pose2D(0.0, 0.0, 0.0), Pose2D(0.05, 0.3, math.radians(10.0))
+
+    def goal_at(t: float) -> Pose2D:
+        s = min(max((t - 2.0) / 3.0, 0.0), 1.0)
+        s = s * s * (3.0 - 2.0 * s)
+        return Pose2D(old_goal.x + s * (new_goal.x - old_goal.x), old_goal.y + s * (new_goal.y - old_goal.y),
+                      old_goal.yaw + s * (new_goal.yaw - old_goal.yaw))
+
+    robot, moved_during_push, first_motion = Pose2D(0.0, 0.0, 0.0), 0.0, None
+    for k in range(int(40.0 / dt)):
+        t = k * dt
+        true = relative_camera_pose(robot, goal_at(t))
+        measured = RelativePose(true.theta + rng.normal(0.0, math.radians(0.02)), true.t_x + rng.normal(0.0, 0.001),
+                                true.t_y + rng.normal(0.0, 0.001))
+        command = controller.step(measured, dt)
+        if t < 2.0:
+            assert command == (0.0, 0.0)
+        if 2.0 <= t < 5.0:
+            moved_during_push += abs(command.v) * dt + abs(command.omega) * dt
+        if first_motion is None and command != (0.0, 0.0):
+            first_motion = t
+        robot = integrate_unicycle(robot, command, dt)
+    final = relative_camera_pose(robot, new_goal)
+    assert controller.phase is TimedPhase.PARKED
+    assert math.hypot(final.t_x, final.t_y) < 0.01 and abs(math.degrees(final.theta)) < 0.5
+    if hold:
+        # Still until the bed has (nearly) stopped: the eased push's last 0.3 s move it less than 5 mm.
+        assert moved_during_push == 0.0 and first_motion is not None and 4.7 <= first_motion <= 5.5
+    else:
+        assert moved_during_push > 0.05  # without the wait it starts on a goal that is still moving

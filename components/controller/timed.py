@@ -78,6 +78,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from dataclasses import dataclass
 from functools import cached_property
 from typing import NamedTuple
@@ -178,6 +179,15 @@ class TimedParameters:
     # parked → in Γ → final rotation → parked three times in 0.5 s), a moved bed stays beyond them (and
     # the filter's MOVED restarts at once).
     restart_dwell_s: float = 0.4
+    # Parked, while the object is being moved (its pose changed by more than moving_xy / moving_theta over
+    # moving_window_s, the robot at rest) the robot waits for it to stop, for at most max_moving_hold_s: a
+    # plan made against a bed on the move is made for a goal that is not there (suite seed 5 chose a
+    # re-approach 0.3 s into a 4 s push and took 15 s after it ended; from where it stood once the bed
+    # stopped, the law parks in 9 s).
+    moving_window_s: float = 0.3
+    moving_xy: float = 0.005
+    moving_theta: float = math.radians(0.3)
+    max_moving_hold_s: float = 8.0
     filter: FilterParameters | None = None  # None: pose_filter's defaults with noise_xy / noise_theta
     # The taught points and the image (view.py): a command about to take them out of the image is reshaped.
     view_model: ViewModel | None = None
@@ -198,6 +208,9 @@ class TimedParameters:
     max_object_distance: float = 5.0
 
     def __post_init__(self) -> None:
+        if not (self.moving_window_s > 0 and self.moving_xy > 0 and self.moving_theta > 0
+                and 0 <= self.max_moving_hold_s < math.inf):
+            raise ValueError("moving_window_s, moving_xy, moving_theta > 0; max_moving_hold_s ≥ 0 and finite")
         positive = (self.v_max, self.omega_max, self.accel_max, self.alpha_max, self.settle_periods, self.k_heading,
                     self.carrot_fraction, self.carrot_min, self.view_half_angle, self.object_distance,
                     self.park_xy, self.park_theta, self.backoff_speed, self.backoff_max, self.max_rejected,
@@ -282,6 +295,9 @@ class TimedController:
         self._driving_straight = False
         self._fresh_approach = True
         self._beyond_parked_s = 0.0  # how long the parked robot's pose has been beyond the restart thresholds
+        self._parked_clock_s = 0.0
+        self._parked_poses: deque[tuple[float, RelativePose]] = deque()  # (clock, estimate) while parked
+        self._moving_hold_s = 0.0
         self.detail = ""
 
     @property
@@ -321,6 +337,9 @@ class TimedController:
             desired = self._enter(TimedPhase.WAITING, STOP)
             self.detail = (f"{self._delayed.filter.rejected_in_a_row} poses in a row disagree with the estimate "
                            f"or are too uncertain")
+        elif self._phase is TimedPhase.PARKED and self._object_moving(self._estimate, dt):
+            desired = self._enter(TimedPhase.PARKED, STOP)
+            self.detail = "parked; the object is moving: waiting for it to stop"
         else:
             acting = self._predicted(self._estimate)
             backing_off = self._backing_off(acting, dt)
@@ -448,6 +467,26 @@ class TimedController:
                                   p.braking_fraction * p.alpha_max, p.settle_periods)  # fmt: skip
         return self._enter(TimedPhase.CLOSING_IN if closing_in else TimedPhase.APPROACHING, Command(speed, omega))
 
+    def _object_moving(self, estimate: RelativePose, dt: float) -> bool:
+        """Parked (at rest, so the pose changes only with the object): has the object moved by more than
+        moving_xy / moving_theta over the last moving_window_s, and has the robot waited less than
+        max_moving_hold_s for it?"""
+        p = self.params
+        self._parked_clock_s += dt
+        now = self._parked_clock_s
+        self._parked_poses.append((now, estimate))
+        while len(self._parked_poses) > 2 and self._parked_poses[1][0] <= now - p.moving_window_s:
+            self._parked_poses.popleft()
+        then, before = self._parked_poses[0]
+        moving = now - then >= p.moving_window_s and (
+            math.hypot(estimate.t_x - before.t_x, estimate.t_y - before.t_y) > p.moving_xy
+            or abs(wrap_angle(estimate.theta - before.theta)) > p.moving_theta)
+        if not moving:
+            self._moving_hold_s = 0.0
+            return False
+        self._moving_hold_s += dt
+        return self._moving_hold_s <= p.max_moving_hold_s
+
     def _small_steer(self, pose: RelativePose, robot: Pose2D, position: float, closing_in: bool,
                      dt: float) -> Command | float | None:
         """The last stretch (`steer_min_distance`), turn–drive–turn in the small: a pursuit this close needs a
@@ -569,6 +608,8 @@ class TimedController:
             self._reapproaches = 0
             if self._phase is not TimedPhase.PARKED:
                 self._beyond_parked_s = 0.0
+                self._parked_poses.clear()
+                self._moving_hold_s = 0.0
         self._phase = phase
         self.detail = phase.value
         return command
