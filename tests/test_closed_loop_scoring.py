@@ -182,3 +182,15 @@ def test_the_acted_on_error_with_the_object_standing_leaves_out_the_second_after
     # frame 60: 31 + 59.
     assert still["samples"] == 31 + (150 - 91)
     assert still["position_mm_max"] == pytest.approx(1.0)
+
+
+def test_time_to_rest_is_when_the_robot_stopped_for_good_after_the_objects_last_move() -> None:
+    score = RunScore()
+    for i in range(120):  # moves 1 cm a frame until frame 40, stands, moves again 60-70, then stands
+        x = min(i, 40) * 0.01 + min(max(i - 60, 0), 10) * 0.01
+        score.add_truth(truth(i, x, 0.02))
+    assert score.time_to_rest_s() == pytest.approx(70 * FRAME_NS * 1e-9)
+    moving = RunScore()
+    for i in range(50):
+        moving.add_truth(truth(i, 0.01 * i, 0.02))
+    assert moving.time_to_rest_s() is None

@@ -352,6 +352,21 @@ class RunScore:
             return math.inf, math.inf
         return math.hypot(b.x - a.x, b.y - a.y) / dt, abs(math.remainder(b.yaw - a.yaw, math.tau)) / dt
 
+    def time_to_rest_s(self) -> float | None:
+        """When the robot came to rest for good (no wheel faster than stopped_speed to the end), counted from
+        the start and not before the object's last move; None if it still moves at the end.  For a law that
+        stops short of the tolerance by design (Park–Kuipers, at 5 cm) this is its docking time."""
+        if len(self.samples) < 2:
+            return None
+        since = self.last_object_motion_s()
+        rest_at = None
+        for a, b in zip(reversed(self.samples[:-1]), reversed(self.samples[1:])):
+            speed, turn = self._rates(a, b)
+            if speed + turn * self.wheel_offset_m >= self.stopped_speed_m_s:
+                break
+            rest_at = a.t_s
+        return None if rest_at is None else max(rest_at, since)
+
     def speeds_at_loss_m_s(self) -> list[float]:
         """For each hidden window: the robot's speed as the object disappeared (what it had to brake from)."""
         return [self._rates(self.samples[i - 1], self.samples[i])[0] for i in self._losses()]
@@ -390,6 +405,7 @@ class RunScore:
             "final_heading_error_deg": None if last is None else last.heading_error_deg,
             "time_to_park_s": time_to_park,
             "last_object_motion_s": self.last_object_motion_s(),
+            "time_to_rest_s": self.time_to_rest_s(),
             "reference_time_s": self.reference_time_s(),
             "time_to_park_over_reference": self.park_time_ratio(),
             "first_motion_s": self.first_motion_s(),

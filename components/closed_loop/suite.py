@@ -111,6 +111,9 @@ def run_record(seed: int, summary: dict[str, Any], options: SuiteOptions) -> dic
     parked, since = summary.get("time_to_park_s"), summary.get("last_object_motion_s") or 0.0
     return {"seed": seed, "success": success, "time_to_park_s": summary.get("time_to_park_s"),
             "park_after_last_move_s": None if parked is None else parked - since,
+            "rest_after_last_move_s": None if summary.get("time_to_rest_s") is None else summary["time_to_rest_s"] - since,
+            # At rest within 5 cm of the goal at the end: what Nav2's docking calls docked.
+            "docked": bool(position is not None and position <= 0.05 and summary.get("time_to_rest_s") is not None),
             "reference_time_s": summary.get("reference_time_s"),
             "park_over_reference": summary.get("time_to_park_over_reference"),
             "final_position_mm": None if position is None else 1e3 * position,
@@ -141,6 +144,7 @@ def aggregate(records: list[dict[str, Any]]) -> dict[str, Any]:
     parks = values("time_to_park_s", True)
     after_move = values("park_after_last_move_s", True)
     ratios = values("park_over_reference", True)
+    rests = [r["rest_after_last_move_s"] for r in records if r.get("docked") and r["rest_after_last_move_s"] is not None]
     return {
         "runs": len(records),
         "success_rate": sum(r["success"] for r in records) / len(records) if records else None,
@@ -148,6 +152,8 @@ def aggregate(records: list[dict[str, Any]]) -> dict[str, Any]:
         "park_after_last_move_s_p50": _percentile(after_move, 50),
         "park_after_last_move_s_p90": _percentile(after_move, 90),
         "park_over_reference_p50": _percentile(ratios, 50), "park_over_reference_p90": _percentile(ratios, 90),
+        "docked_runs": sum(1 for r in records if r.get("docked")),
+        "rest_after_last_move_s_p50": _percentile(rests, 50), "rest_after_last_move_s_p90": _percentile(rests, 90),
         "final_position_mm_max": max(values("final_position_mm"), default=None),
         "final_heading_deg_max": max(values("final_heading_deg"), default=None),
         "acted_position_mm_p99_worst_run": max(values("acted_position_mm_p99"), default=None),
@@ -218,7 +224,10 @@ def markdown_table(per_law: dict[str, dict[str, Any]]) -> str:
                      f"{a.get('acted_still_runs')} runs, worst ≤ 30 mm and ≤ 1° in "
                      f"{a.get('acted_still_runs_max_within')} (worst run p99 "
                      f"{_fmt(a.get('acted_still_position_mm_p99_worst_run'))} mm, max "
-                     f"{_fmt(a.get('acted_still_position_mm_max'))} mm / {_fmt(a.get('acted_still_heading_deg_max'), 2)}°)")
+                     f"{_fmt(a.get('acted_still_position_mm_max'))} mm / {_fmt(a.get('acted_still_heading_deg_max'), 2)}°); "
+                     f"at rest within 5 cm (docked, as Nav2 counts it) in {a.get('docked_runs')} runs, "
+                     f"after the object's last move p50 / p90 {_fmt(a.get('rest_after_last_move_s_p50'))} / "
+                     f"{_fmt(a.get('rest_after_last_move_s_p90'))} s")
     failures = [(law, f) for law, a in per_law.items() for f in a["failures"]]
     if failures:
         lines.append("")
