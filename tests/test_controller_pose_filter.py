@@ -65,18 +65,20 @@ def test_a_real_jump_of_thirty_centimetres_is_accepted_within_five_frames(law: s
     rng = np.random.default_rng(3)
     controller, pose = LAWS[law](), Pose2D(-1.0, 0.1, 0.05)
     estimates_after_push = []
-    for k in range(push_frame + 5):
+    for k in range(push_frame + 20):
         goal = old if k < push_frame else new
         true = relative_camera_pose(pose, goal)
         measured = RelativePose(true.theta + rng.normal(0, SIGMA_THETA), true.t_x + rng.normal(0, SIGMA_XY),
                                 true.t_y + rng.normal(0, SIGMA_XY))
         pose = integrate_unicycle(pose, controller.step(measured, DT), DT)
-        if k >= push_frame:
+        if push_frame <= k < push_frame + 5:
             estimate = controller.estimate
             estimates_after_push.append(math.hypot(estimate.t_x - true.t_x, estimate.t_y - true.t_y))
     assert estimates_after_push[0] > 0.25  # the first frame of the jump is not believed yet
     assert estimates_after_push[-1] < 0.01  # five frames later it is
-    assert controller.mode is not ControllerMode.PARKED  # and the robot drives to the new goal
+    # and the robot drives to the new goal (the timed law, parked, first waits 0.3 s for the object to be
+    # still: a jump looks like a move until then)
+    assert controller.mode is not ControllerMode.PARKED
 
 
 @filtered_laws

@@ -259,3 +259,39 @@ def test_parked_it_waits_while_the_object_is_being_moved_and_then_parks_at_the_n
         assert moved_during_push == 0.0 and first_motion is not None and 4.7 <= first_motion <= 5.5
     else:
         assert moved_during_push > 0.05  # without the wait it starts on a goal that is still moving
+
+
+GOAL_IN_BED = Pose2D(1.5, 0.0, math.pi)  # the goal camera 1.5 m in front of the bed's foot, facing it
+
+
+@pytest.mark.parametrize("push", [(0.2511, 0.0794, -22.736), (0.0, 0.3, 10.0), (-0.0377, -0.1767, -14.099),
+                                  (-0.4103, -0.1322, -4.54)])
+def test_after_a_push_it_leaves_the_park_as_a_fresh_approach_within_twice_the_floor(
+        push: tuple[float, float, float]) -> None:
+    # Pushes of the suite (bed frame: x, y [m], yaw [°]) eased over 4 s while the robot is parked. From the
+    # park the law once went straight to a re-approach beside the new goal and then had to back off for
+    # room anyway (seed 5: 2.26× the floor here); decided afresh, room first, it backs off once.
+    new_goal = GOAL_IN_BED.inverse().compose(Pose2D(push[0], push[1], math.radians(push[2])).compose(GOAL_IN_BED))
+    controller, dt = TimedController(TimedParameters(motion_delay_s=0.0)), 1.0 / 30.0
+    rng = np.random.default_rng(1)
+
+    def goal_at(t: float) -> Pose2D:
+        s = min(max((t - 2.0) / 4.0, 0.0), 1.0)
+        s = s * s * (3.0 - 2.0 * s)
+        return Pose2D(s * new_goal.x, s * new_goal.y, s * new_goal.yaw)
+
+    robot, parked_at, phases = Pose2D(0.0, 0.0, 0.0), None, []
+    for k in range(int(40.0 / dt)):
+        t = k * dt
+        true = relative_camera_pose(robot, goal_at(t))
+        measured = RelativePose(true.theta + rng.normal(0.0, math.radians(0.02)), true.t_x + rng.normal(0.0, 0.001),
+                                true.t_y + rng.normal(0.0, 0.001))
+        robot = integrate_unicycle(robot, controller.step(measured, dt), dt)
+        phases.append(controller.phase)
+        final = relative_camera_pose(robot, new_goal)
+        within = math.hypot(final.t_x, final.t_y) < 0.01 and abs(math.degrees(final.theta)) < 0.5
+        parked_at = (parked_at if parked_at is not None else t) if within and t >= 6.0 else None
+    assert parked_at is not None and controller.phase is TimedPhase.PARKED
+    floor = turn_drive_turn(Pose2D(0.0, 0.0, 0.0), new_goal, OUR_LIMITS).total_s
+    assert (parked_at - 6.0) / floor <= 2.0
+    assert TimedPhase.REAPPROACH not in phases

@@ -342,6 +342,12 @@ class TimedController:
             self.detail = "parked; the object is moving: waiting for it to stop"
         else:
             acting = self._predicted(self._estimate)
+            if self._phase is TimedPhase.PARKED and not self._stays_parked(acting, dt):
+                # Leaving the park for a goal that moved: the approach is decided afresh, room first (from
+                # the park the law went straight to a re-approach beside the new goal, then had to back off
+                # for room anyway: suite seed 5, 15.6 s after the push where a fresh start takes 9 s).
+                self._phase = TimedPhase.APPROACHING
+                self._fresh_approach = True
             backing_off = self._backing_off(acting, dt)
             if backing_off is not None:
                 desired = backing_off
@@ -389,13 +395,8 @@ class TimedController:
         phase = self._phase
 
         if phase is TimedPhase.PARKED:
-            if position <= t.goal_xy and heading <= t.goal_theta:
-                self._beyond_parked_s = 0.0
-                return self._enter(TimedPhase.PARKED, STOP)
-            self._beyond_parked_s += dt
-            if self._beyond_parked_s < p.restart_dwell_s:
-                return self._enter(TimedPhase.PARKED, STOP)
-        elif heading <= t.zero_theta and (
+            return self._enter(TimedPhase.PARKED, STOP)  # step() lets it leave (_stays_parked)
+        if heading <= t.zero_theta and (
             position <= t.zero_xy or (phase is TimedPhase.FINAL_ROTATION and position <= t.goal_xy)
         ):
             return self._enter(TimedPhase.PARKED, STOP)
@@ -466,6 +467,15 @@ class TimedController:
         omega = rest_to_rest_rate(heading_error, dt, min(p.omega_max, k_heading * abs(heading_error)),
                                   p.braking_fraction * p.alpha_max, p.settle_periods)  # fmt: skip
         return self._enter(TimedPhase.CLOSING_IN if closing_in else TimedPhase.APPROACHING, Command(speed, omega))
+
+    def _stays_parked(self, pose: RelativePose, dt: float) -> bool:
+        """Parked within the restart thresholds, or beyond them for less than restart_dwell_s."""
+        p, t = self.params, self.params.thresholds
+        if math.hypot(pose.t_x, pose.t_y) <= t.goal_xy and abs(pose.theta) <= t.goal_theta:
+            self._beyond_parked_s = 0.0
+            return True
+        self._beyond_parked_s += dt
+        return self._beyond_parked_s < p.restart_dwell_s
 
     def _object_moving(self, estimate: RelativePose, dt: float) -> bool:
         """Parked (at rest, so the pose changes only with the object): has the object moved by more than
