@@ -295,3 +295,22 @@ def test_after_a_push_it_leaves_the_park_as_a_fresh_approach_within_twice_the_fl
     floor = turn_drive_turn(Pose2D(0.0, 0.0, 0.0), new_goal, OUR_LIMITS).total_s
     assert (parked_at - 6.0) / floor <= 2.0
     assert TimedPhase.REAPPROACH not in phases
+
+
+def test_parked_a_small_jump_the_filter_calls_a_move_still_waits_the_dwell_and_a_large_one_does_not() -> None:
+    def first_motion_after_jump(jump_m: float) -> float:
+        controller, dt = TimedController(TimedParameters(motion_delay_s=0.0)), 1.0 / 30.0
+        rng = np.random.default_rng(2)
+        for k in range(int(6.0 / dt)):
+            offset = jump_m if k * dt >= 3.0 else 0.0
+            command = controller.step(RelativePose(rng.normal(0.0, 1e-4), rng.normal(0.0, 5e-4),
+                                                   offset + rng.normal(0.0, 5e-4)), dt)
+            if k * dt < 3.0:
+                assert controller.phase is TimedPhase.PARKED or k * dt < 1.0
+            elif command != (0.0, 0.0):
+                return k * dt - 3.0
+        return math.inf
+
+    small, large = first_motion_after_jump(0.008), first_motion_after_jump(0.05)
+    assert small >= TimedParameters().restart_dwell_s  # 8 mm: beyond the restart threshold, within 2×
+    assert large < small  # 5 cm: a move, no dwell (only the wait for the object to be still)

@@ -321,11 +321,18 @@ class TimedController:
         (the filter then predicts with the commands it sent, `motion_delay_s` late)."""
         pose = validate_pose(pose)
         dt = validate_dt(dt)
+        before = self._estimate
         self.verdict = self._delayed.step(pose, dt, covariance_matrix(covariance), moved)  # type: ignore[arg-type]
         self._estimate = self._delayed.estimate
         if self.verdict is Verdict.MOVED:
             self._fresh_approach = True  # a new goal: decide again whether there is room
-            self._beyond_parked_s = math.inf  # and no dwell before leaving the old one
+            t = self.params.thresholds
+            if before is None or self._estimate is None or (
+                    math.hypot(self._estimate.t_x - before.t_x, self._estimate.t_y - before.t_y) > 2.0 * t.goal_xy
+                    or abs(wrap_angle(self._estimate.theta - before.theta)) > 2.0 * t.goal_theta):
+                self._beyond_parked_s = math.inf  # and no dwell before leaving the old one
+            # (a "move" within twice the restart thresholds is as likely the filter taking the robot's own last
+            # turn for one: suite seed 18 went parked → final rotation → parked twice in 0.8 s)
             self._backoff_spent = False
             # Not a reason to forget the re-approaches: the filter can take the robot's own reversing and
             # turning for a small move, and the same short re-approach then repeated for 70 s (bed_pushed).
