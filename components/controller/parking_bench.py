@@ -166,8 +166,12 @@ def simulate_parking(
     seed: int = 0,
     object_distance: float = OBJECT_DISTANCE_M,
     on_step: Callable[[float, Pose2D, Command], None] | None = None,
+    camera: bool = True,
 ) -> dict[str, Any]:
-    """One closed-loop run; returns the measured quantities (see ParkingResult)."""
+    """One closed-loop run; returns the measured quantities (see ParkingResult).  `camera`: the pose comes
+    from a camera on the object, its σ growing with the distance to it; False (the paper's cases): σ stays
+    the same everywhere (there is no object to see, and from 7-11 m a camera's σ of 57-108 mm would be
+    beyond what the filter acts on, pose_filter.py's max_sigma_xy)."""
     c = conditions
     dt = 1.0 / c.rate_hz
     rng = np.random.default_rng(seed)
@@ -197,7 +201,7 @@ def simulate_parking(
         worst_bearing = max(worst_bearing, abs(math.degrees(object_bearing(truth, object_distance))))
         # σ grows with the square of the distance to the object (a stereo-like depth error).
         to_object = math.hypot(truth.t_x + object_distance * math.cos(truth.theta), truth.t_y)
-        growth = max(1.0, to_object / object_distance) ** 2
+        growth = max(1.0, to_object / object_distance) ** 2 if camera else 1.0
         measured = RelativePose(truth.theta + rng.normal(0.0, c.sigma_theta_rad * math.sqrt(growth)),
                                 truth.t_x + rng.normal(0.0, c.sigma_xy_m * growth),
                                 truth.t_y + rng.normal(0.0, c.sigma_xy_m * growth))  # fmt: skip
@@ -264,7 +268,7 @@ def run_bench(
             duration = conditions.duration_s if view else max(conditions.duration_s, 120.0)
             cond = BenchConditions(**{**conditions.__dict__, "duration_s": duration})
             measured = simulate_parking(controller, limits, start, goal, cond, seed=seed * 1000 + k,
-                                        object_distance=OBJECT_DISTANCE_M)
+                                        object_distance=OBJECT_DISTANCE_M, camera=view)
             results.append(ParkingResult(law, start_name, reference, **measured))
     return results
 
