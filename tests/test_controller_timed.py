@@ -314,3 +314,13 @@ def test_parked_a_small_jump_the_filter_calls_a_move_still_waits_the_dwell_and_a
     small, large = first_motion_after_jump(0.008), first_motion_after_jump(0.05)
     assert small >= TimedParameters().restart_dwell_s  # 8 mm: beyond the restart threshold, within 2×
     assert large < small  # 5 cm: a move, no dwell (only the wait for the object to be still)
+
+
+def test_in_the_parking_bench_the_paper_cases_park_without_a_camera_to_lose() -> None:
+    # No camera in the paper's cases: the pose noise stays σ 2 mm / 0.05° from their 7-11 m (grown as a
+    # camera's it would be beyond what the filter acts on, and the law would never start).
+    from components.controller.parking_bench import run_bench
+
+    results = run_bench(laws=("timed",), random_count=0, include_paper_cases=True)
+    cases = [r for r in results if r.start.startswith("paper_case")]
+    assert len(cases) == 4 and all(r.park_s is not None and r.final_xy_mm < 10.0 for r in cases)
