@@ -343,6 +343,9 @@ class GroundTruth(_Message, frozen=True):
     # Host clock (ns) when this frame was published: maps simulation-time stamps
     # back to wall time, so latency can be measured under a speed-up factor.
     wall_stamp_ns: Stamp = 0
+    # The scenario hides the object in this frame (an occlusion, or taken away); object_visible is
+    # also False when it is merely outside the camera's view.
+    object_hidden: bool = False
 
 
 MESSAGE_TYPES: tuple[type[msgspec.Struct], ...] = (

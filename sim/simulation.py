@@ -83,7 +83,8 @@ class Simulation:
                                    fx=self.intrinsics.fx, exposure_ev=exposure_ev)
         truth = ground_truth(state.robot, self.physics.camera_in_body, state.object_pose,
                              self.physics.goal_camera_in_object,
-                             object_visible=not state.object_hidden and result.object_pixels > 0)
+                             object_visible=not state.object_hidden and result.object_pixels > 0,
+                             object_hidden=state.object_hidden)
         return Frame(state, image, result.depth, result.object_mask, truth)
 
     def snapshot_goal(self, *, exposure_ev: float | None = None, back_m: float = 0.0,

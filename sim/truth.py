@@ -22,15 +22,16 @@ class Truth(NamedTuple):
     relative: RelativePose
     chained: ChainedState
     object_visible: bool
+    object_hidden: bool = False
 
 
 def ground_truth(robot: Pose2D, camera_in_body: Pose2D, object_pose: Pose2D, goal_camera_in_object: Pose2D,
-                 object_visible: bool) -> Truth:
+                 object_visible: bool, object_hidden: bool = False) -> Truth:
     camera = robot.compose(camera_in_body)
     goal_camera = object_pose.compose(goal_camera_in_object)
     relative = relative_camera_pose(camera, goal_camera)
     return Truth(robot, camera, object_pose, goal_camera, relative,
-                 chained_state_from_pose(relative), object_visible)
+                 chained_state_from_pose(relative), object_visible, object_hidden)
 
 
 def _pose_msg(pose: Pose2D) -> Pose2DMsg:
@@ -53,4 +54,5 @@ def truth_message(truth: Truth, header: Header, wall_stamp_ns: int = 0) -> Groun
         z1=float(truth.chained.z1),
         z2=float(truth.chained.z2),
         object_visible=bool(truth.object_visible),
+        object_hidden=bool(truth.object_hidden),
     )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 import pytest
 
 from components.closed_loop.scoring import RunScore
@@ -194,3 +195,25 @@ def test_time_to_rest_is_when_the_robot_stopped_for_good_after_the_objects_last_
     for i in range(50):
         moving.add_truth(truth(i, 0.01 * i, 0.02))
     assert moving.time_to_rest_s() is None
+
+
+def test_the_ratio_after_the_last_event_counts_from_the_objects_reappearance_too() -> None:
+    # Standing 0.6 m behind the goal until frame 90 (hidden 30-60), then 1 cm a frame onto it: parked at
+    # frame 150. From the start the floor is that of 0.6 m; from the reappearance (frame 60) the same.
+    score = RunScore()
+    for i in range(200):
+        x = -0.6 + 0.01 * min(max(i - 90, 0), 60)
+        sample = truth(i, x, abs(x) + 0.002, visible=not 30 <= i < 60)
+        sample = msgspec.structs.replace(sample, object_hidden=30 <= i < 60,
+                                         camera=Pose2DMsg(x=x, y=0.0, yaw=0.0))
+        score.add_truth(sample)
+    assert score.last_object_motion_s() == 0.0
+    assert score.last_event_s() == pytest.approx(60 * FRAME_NS * 1e-9)  # the first frame seen again
+    from interfaces.frames import Pose2D
+    from interfaces.reference_time import MotionLimits, turn_drive_turn
+
+    floor = turn_drive_turn(Pose2D(-0.6, 0.0, 0.0), Pose2D(0.0, 0.0, 0.0), MotionLimits()).total_s
+    parked = score.time_to_park_s()
+    assert parked == pytest.approx(150 * FRAME_NS * 1e-9, abs=2 * FRAME_NS * 1e-9)
+    assert score.park_time_ratio_after_event() == pytest.approx((parked - 60 * FRAME_NS * 1e-9) / floor)
+    assert score.park_time_ratio() == pytest.approx(parked / floor)

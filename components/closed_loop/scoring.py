@@ -64,6 +64,7 @@ class TrajectorySample:
     camera_x: float = 0.0  # the robot's camera, as the goal camera is one (world frame)
     camera_y: float = 0.0
     camera_yaw: float = 0.0
+    hidden: bool = False  # the scenario hides the object (not merely out of the camera's view)
 
 
 @dataclass
@@ -116,7 +117,8 @@ class RunScore:
             goal_x=truth.goal_camera.x, goal_y=truth.goal_camera.y, goal_yaw=truth.goal_camera.yaw,
             position_error_m=math.hypot(truth.t_x, truth.t_y),
             heading_error_deg=abs(math.degrees(truth.theta)), visible=truth.object_visible,
-            camera_x=truth.camera.x, camera_y=truth.camera.y, camera_yaw=truth.camera.yaw))
+            camera_x=truth.camera.x, camera_y=truth.camera.y, camera_yaw=truth.camera.yaw,
+            hidden=truth.object_hidden))
 
     def add_pose(self, pose: RelativePoseEstimate) -> None:
         self.poses += 1
@@ -322,6 +324,30 @@ class RunScore:
         return turn_drive_turn(Pose2D(start.camera_x, start.camera_y, start.camera_yaw),
                                Pose2D(goal.goal_x, goal.goal_y, goal.goal_yaw), MotionLimits()).total_s
 
+    def last_event_s(self) -> float:
+        """The later of the object's last move and the end of its last hiding (0 if neither): from then on
+        the robot could know where the goal is, as the turn–drive–turn floor assumes."""
+        last = self.last_object_motion_s()
+        for previous, sample in zip(self.samples, self.samples[1:]):
+            if previous.hidden and not sample.hidden:
+                last = max(last, sample.t_s)
+        return last
+
+    def park_time_ratio_after_event(self) -> float | None:
+        """(time to park − last_event_s) / the floor from where the camera was then (None: not parked, or
+        parked before the object was last hidden and stayed so)."""
+        parked = self.time_to_park_s()
+        if parked is None or not self.samples:
+            return None
+        since = self.last_event_s()
+        start = next(sample for sample in self.samples if sample.t_s >= since)
+        goal = self.samples[-1]
+        floor = turn_drive_turn(Pose2D(start.camera_x, start.camera_y, start.camera_yaw),
+                                Pose2D(goal.goal_x, goal.goal_y, goal.goal_yaw), MotionLimits()).total_s
+        if floor <= 0.0:
+            return None
+        return max(parked - since, 0.0) / floor
+
     def park_time_ratio(self) -> float | None:
         """(time to park − when the object last moved) / reference_time_s: 1 is the floor."""
         parked, reference = self.time_to_park_s(), self.reference_time_s()
@@ -406,6 +432,8 @@ class RunScore:
             "time_to_park_s": time_to_park,
             "last_object_motion_s": self.last_object_motion_s(),
             "time_to_rest_s": self.time_to_rest_s(),
+            "last_event_s": self.last_event_s(),
+            "time_to_park_over_reference_after_event": self.park_time_ratio_after_event(),
             "reference_time_s": self.reference_time_s(),
             "time_to_park_over_reference": self.park_time_ratio(),
             "first_motion_s": self.first_motion_s(),

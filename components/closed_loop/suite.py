@@ -116,6 +116,7 @@ def run_record(seed: int, summary: dict[str, Any], options: SuiteOptions) -> dic
             "docked": bool(position is not None and position <= 0.05 and summary.get("time_to_rest_s") is not None),
             "reference_time_s": summary.get("reference_time_s"),
             "park_over_reference": summary.get("time_to_park_over_reference"),
+            "park_over_reference_after_event": summary.get("time_to_park_over_reference_after_event"),
             "final_position_mm": None if position is None else 1e3 * position,
             "final_heading_deg": heading,
             "acted_position_mm_p99": acted.get("position_mm_p99"), "acted_position_mm_max": acted.get("position_mm_max"),
@@ -144,6 +145,7 @@ def aggregate(records: list[dict[str, Any]]) -> dict[str, Any]:
     parks = values("time_to_park_s", True)
     after_move = values("park_after_last_move_s", True)
     ratios = values("park_over_reference", True)
+    after_event = values("park_over_reference_after_event", True)
     rests = [r["rest_after_last_move_s"] for r in records if r.get("docked") and r["rest_after_last_move_s"] is not None]
     return {
         "runs": len(records),
@@ -152,6 +154,8 @@ def aggregate(records: list[dict[str, Any]]) -> dict[str, Any]:
         "park_after_last_move_s_p50": _percentile(after_move, 50),
         "park_after_last_move_s_p90": _percentile(after_move, 90),
         "park_over_reference_p50": _percentile(ratios, 50), "park_over_reference_p90": _percentile(ratios, 90),
+        "park_over_reference_after_event_p50": _percentile(after_event, 50),
+        "park_over_reference_after_event_p90": _percentile(after_event, 90),
         "docked_runs": sum(1 for r in records if r.get("docked")),
         "rest_after_last_move_s_p50": _percentile(rests, 50), "rest_after_last_move_s_p90": _percentile(rests, 90),
         "final_position_mm_max": max(values("final_position_mm"), default=None),
@@ -227,7 +231,10 @@ def markdown_table(per_law: dict[str, dict[str, Any]]) -> str:
                      f"{_fmt(a.get('acted_still_position_mm_max'))} mm / {_fmt(a.get('acted_still_heading_deg_max'), 2)}°); "
                      f"at rest within 5 cm (docked, as Nav2 counts it) in {a.get('docked_runs')} runs, "
                      f"after the object's last move p50 / p90 {_fmt(a.get('rest_after_last_move_s_p50'))} / "
-                     f"{_fmt(a.get('rest_after_last_move_s_p90'))} s")
+                     f"{_fmt(a.get('rest_after_last_move_s_p90'))} s; ÷ turn–drive–turn from the object's last move "
+                     f"or reappearance, whichever is later, p50 / p90 "
+                     f"{_fmt(a.get('park_over_reference_after_event_p50'), 2)} / "
+                     f"{_fmt(a.get('park_over_reference_after_event_p90'), 2)}")
     failures = [(law, f) for law, a in per_law.items() for f in a["failures"]]
     if failures:
         lines.append("")
