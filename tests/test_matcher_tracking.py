@@ -283,3 +283,22 @@ def test_at_the_taught_view_reanchored_tracks_are_as_exact_as_detection(model) -
     assert not results[0].reanchored and np.median(before) > 0.3  # the followed tracks' own error
     assert np.median(errors) <= np.median(detected_errors) + 0.02
     assert np.percentile(errors, 90) <= np.percentile(detected_errors, 90) + 0.05
+
+
+def test_a_reanchoring_whose_points_are_all_lost_on_the_way_leaves_the_tracks_as_they_are(model, trajectory) -> None:  # noqa: ANN001
+    # Full matching of a frame the view has since moved away from: followed to the previous frame, none of
+    # its points survive (here: its frame is blank). The tracks must stay, and the next frame be tracked
+    # (replaced by nothing, the next frame crashed the matcher: suite seed 9).
+    from components.matcher.tracking import _ReanchorJob
+
+    poses, images = trajectory
+    tracker = TrackingMatcher(FeatureMatcher.for_model(model), TrackingSettings(reanchor_frames=0))
+    tracker.match(images[0], CAMERA)
+    tracker.match(images[1], CAMERA)
+    before = len(tracker._tracks)  # noqa: SLF001
+    full = FeatureMatcher.for_model(model).match(images[1], CAMERA)
+    blank = np.zeros(images[1].shape[:2], np.uint8)
+    tracker._job = _ReanchorJob(blank, full)  # noqa: SLF001 - a finished re-anchoring, as from the thread
+    result = tracker.match(images[2], CAMERA)
+    assert not result.reanchored and result.mode is not MatchMode.FULL and len(result) >= 0.8 * before
+    assert np.mean(errors_px(model, result, poses[2]) < 3.0) >= 0.95

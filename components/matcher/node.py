@@ -115,7 +115,13 @@ def _serve(matcher: TrackingMatcher, model: ReferenceModel, config: MatcherConfi
             camera = cameras.get(key)
             if camera is None:
                 camera = cameras[key] = pinhole_camera(calibration)
-            result = matcher.match(image_array(image), camera)
+            try:
+                result = matcher.match(image_array(image), camera)
+            except Exception:  # noqa: BLE001 - one frame's failure must not end the matcher (it did: seed 9)
+                node.count("errors")
+                node.log.exception("matching failed on this frame; starting again from full matching")
+                matcher.reset()
+                continue
             stamp = None
             if config.stamp_clock == "source":
                 stamp = (image.header.source_stamp_ns or image.header.stamp_ns) + \

@@ -400,6 +400,11 @@ class TrackingMatcher:
         anchored = self._capped(Tracks.of(full))
         if job.gray is not self._previous:
             anchored = self._check_descriptors(self._follow(anchored, job.gray, self._previous), self._previous)
+        if len(anchored) < self.settings.min_tracks:
+            # Followed from its frame to the previous one, too few of full matching's points survived (the
+            # view moved on meanwhile): the tracks stay as they are, and the next re-anchoring tries again.
+            # (Replaced by none, the next frame had nothing to follow: the matcher crashed, suite seed 9.)
+            return False
         self._tracks = anchored
         self._acquired = self._tracks
         self._full_count = self._target_count(len(full))
@@ -432,6 +437,8 @@ class TrackingMatcher:
         """Forward–backward Lucas–Kanade; tracks that fail either way, or leave the image, are dropped."""
         import cv2
 
+        if len(tracks) == 0:
+            return tracks
         settings = self.settings
         window = (settings.window_px, settings.window_px)
         # Only the region around the tracks is needed: both pyramids of a crop cost a fraction of
