@@ -217,3 +217,14 @@ def test_the_ratio_after_the_last_event_counts_from_the_objects_reappearance_too
     assert parked == pytest.approx(150 * FRAME_NS * 1e-9, abs=2 * FRAME_NS * 1e-9)
     assert score.park_time_ratio_after_event() == pytest.approx((parked - 60 * FRAME_NS * 1e-9) / floor)
     assert score.park_time_ratio() == pytest.approx(parked / floor)
+
+
+def test_a_robot_that_stayed_parked_through_the_last_hiding_is_timed_from_the_last_move() -> None:
+    score = RunScore()
+    for i in range(200):  # parks at frame 60, the object hidden 100-130 while it stays parked
+        x = -0.6 + 0.01 * min(i, 60)
+        sample = truth(i, x, abs(x) + 0.002, visible=not 100 <= i < 130)
+        score.add_truth(msgspec.structs.replace(sample, object_hidden=100 <= i < 130,
+                                                camera=Pose2DMsg(x=x, y=0.0, yaw=0.0)))
+    assert score.time_to_park_s() < score.last_event_s()
+    assert score.park_time_ratio_after_event() == pytest.approx(score.park_time_ratio())

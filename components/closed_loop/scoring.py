@@ -334,19 +334,22 @@ class RunScore:
         return last
 
     def park_time_ratio_after_event(self) -> float | None:
-        """(time to park − last_event_s) / the floor from where the camera was then (None: not parked, or
-        parked before the object was last hidden and stayed so)."""
+        """(time to park − last_event_s) / the floor from where the camera was then (None: not parked).  A
+        robot that stayed parked through the object's last hiding is timed from the object's last move, as
+        park_time_ratio (the hiding cost it nothing)."""
         parked = self.time_to_park_s()
         if parked is None or not self.samples:
             return None
         since = self.last_event_s()
+        if parked < since:
+            return self.park_time_ratio()
         start = next(sample for sample in self.samples if sample.t_s >= since)
         goal = self.samples[-1]
         floor = turn_drive_turn(Pose2D(start.camera_x, start.camera_y, start.camera_yaw),
                                 Pose2D(goal.goal_x, goal.goal_y, goal.goal_yaw), MotionLimits()).total_s
         if floor <= 0.0:
             return None
-        return max(parked - since, 0.0) / floor
+        return (parked - since) / floor
 
     def park_time_ratio(self) -> float | None:
         """(time to park − when the object last moved) / reference_time_s: 1 is the floor."""
