@@ -62,10 +62,17 @@ def test_past_the_newest_sample_it_extrapolates_a_little_and_otherwise_says_it_d
     assert history.motion_between(700 * MS, 870 * MS) is None  # 70 ms past it
     assert history.motion_between(-10 * MS, 100 * MS) is None  # before the first
     assert history.motion_between(500 * MS, 400 * MS) is None  # backwards
-    gappy = OdometryHistory(max_gap_s=0.1)
-    for stamp, pose, command in truth[0:200:20] + truth[400:801:20]:  # silent from 0.18 s to 0.4 s
-        gappy.add(OdometrySample(stamp, pose, command.v, command.omega))
-    assert gappy.motion_between(100 * MS, 500 * MS) is None
+    stalled = OdometryHistory(max_gap_s=0.1, max_silence_s=1.0)
+    for stamp, pose, command in truth[0:200:20] + truth[500:801:20]:  # silent from 0.18 s to 0.5 s: a stall
+        stalled.add(OdometrySample(stamp, pose, command.v, command.omega))
+    bridged = stalled.motion_between(100 * MS, 600 * MS)  # the odom pose is cumulative: still the motion
+    expected = truth[600][1].relative_to(truth[100][1])
+    assert bridged is not None and math.hypot(bridged.x - expected.x, bridged.y - expected.y) < 1e-6
+    assert stalled.motion_between(100 * MS, 300 * MS) is None  # 0.3 s is inside the silence: not known
+    restarted = OdometryHistory(max_gap_s=0.1, max_silence_s=0.2)
+    for stamp, pose, command in truth[0:200:20] + truth[500:801:20]:  # silent longer than a restart takes
+        restarted.add(OdometrySample(stamp, pose, command.v, command.omega))
+    assert restarted.motion_between(100 * MS, 600 * MS) is None
     history.add(OdometrySample(900 * MS, Pose2D(math.nan, 0.0, 0.0), 0.0, 0.0))  # ignored, as is the past
     history.add(OdometrySample(100 * MS, Pose2D(5.0, 0.0, 0.0), 0.0, 0.0))
     assert history.newest_ns == 800 * MS

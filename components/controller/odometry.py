@@ -33,11 +33,19 @@ class OdometrySample:
 
 
 class OdometryHistory:
-    def __init__(self, keep_s: float = 5.0, max_gap_s: float = 0.1, max_extrapolation_s: float = 0.05) -> None:
-        if not (keep_s > 0 and max_gap_s > 0 and max_extrapolation_s >= 0):
-            raise ValueError("odometry history: keep_s and max_gap_s > 0, max_extrapolation_s ≥ 0")
+    def __init__(self, keep_s: float = 5.0, max_gap_s: float = 0.1, max_extrapolation_s: float = 0.05,
+                 max_silence_s: float = 1.0) -> None:
+        if not (keep_s > 0 and max_gap_s > 0 and max_extrapolation_s >= 0 and max_silence_s >= max_gap_s):
+            raise ValueError("odometry history: keep_s, max_gap_s > 0, max_extrapolation_s ≥ 0, "
+                             "max_silence_s ≥ max_gap_s")
         self.keep_ns = int(keep_s * 1e9)
-        self.max_gap_ns = int(max_gap_s * 1e9)
+        self.max_gap_ns = int(max_gap_s * 1e9)  # interpolating a pose across a longer gap: not known
+        # Between the two stamps a silence this long is taken for a driver that restarted (its odom frame
+        # reset): a process start and a CAN bring-up take seconds.  A shorter one is a stall of the
+        # publication: the driver's odom pose is cumulative, so the difference of the two is still the motion
+        # (the suite's seed 36 fell back to the commands after a 0.8 s stall and acted on a pose 138 mm off
+        # at a reversal).
+        self.max_silence_ns = int(max_silence_s * 1e9)
         self.max_extrapolation_ns = int(max_extrapolation_s * 1e9)
         self._stamps: list[int] = []
         self._samples: list[OdometrySample] = []
@@ -93,6 +101,6 @@ class OdometryHistory:
         first = bisect.bisect_right(self._stamps, start_ns)
         last = bisect.bisect_left(self._stamps, end_ns)
         inside = self._stamps[max(first - 1, 0):last + 1]
-        if any(b - a > self.max_gap_ns for a, b in zip(inside, inside[1:])):
+        if any(b - a > self.max_silence_ns for a, b in zip(inside, inside[1:])):
             return None
         return end.relative_to(start)
