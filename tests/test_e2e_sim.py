@@ -98,12 +98,17 @@ def test_a_push_during_the_approach_is_followed_and_the_robot_parks_at_the_new_g
     assert_acted_on_poses_were_sane(summary)
 
 
-def test_after_parking_a_bed_pushed_out_of_view_is_searched_for_found_and_parked_at(tmp_path: Path) -> None:
+def test_after_parking_a_bed_pushed_while_hidden_is_waited_for_found_and_parked_at(tmp_path: Path) -> None:
+    # The bed vanishes in plain view (70-75 s) and is pushed 0.5 m and 20° meanwhile: an occlusion, so the
+    # robot waits (up to occluded_wait_s) instead of searching, and where the bed reappears still within
+    # the view it needs no search at all (the search itself: tests/test_controller_search.py).
     summary = run_sim(tmp_path, "bed_pushed_out_of_view")
     modes = [entry["mode"] for entry in summary["modes"]]
-    assert "parked" in modes and summary["searches"] >= 1, summary["modes"]
-    first_parked = modes.index("parked")
-    assert "searching" in modes[first_parked:], summary["modes"]
+    assert "parked" in modes, summary["modes"]
+    after_park = summary["modes"][modes.index("parked"):]
+    lost = [entry for entry in after_park if entry["mode"] == "lost"]
+    assert lost and "occluded" in lost[0]["detail"], summary["modes"]
+    assert "failed" not in modes, summary["modes"]
     assert_parked(summary)  # at the goal of the moved bed (the score is after its last move, 73.5 s)
     assert summary["sim_time_s"] > 75.0
 
