@@ -67,6 +67,11 @@ class TrajectorySample:
     hidden: bool = False  # the scenario hides the object (not merely out of the camera's view)
 
 
+def _object_moved(previous: TrajectorySample, sample: TrajectorySample) -> bool:
+    return (abs(sample.object_x - previous.object_x) + abs(sample.object_y - previous.object_y)
+            + abs(sample.object_yaw - previous.object_yaw)) > 1e-9
+
+
 @dataclass
 class RunScore:
     """Accumulates one run. `t_s` is simulation time since the first ground-truth frame."""
@@ -102,23 +107,21 @@ class RunScore:
         stamp = truth.header.stamp_ns
         if self._t0_ns is None:
             self._t0_ns = stamp
-        if self.samples:
-            last = self.samples[-1]
-            if abs(truth.object.x - last.object_x) + abs(truth.object.y - last.object_y) + \
-                    abs(truth.object.yaw - last.object_yaw) > 1e-9:
-                self._object_moved_ns = stamp
         self._recent_frames[stamp] = truth
         if len(self._recent_frames) > 4096:  # a pose or a command derives from a recent frame
             for old in sorted(self._recent_frames)[:1024]:
                 del self._recent_frames[old]
-        self.samples.append(TrajectorySample(
+        sample = TrajectorySample(
             t_s=(stamp - self._t0_ns) * 1e-9, x=truth.robot.x, y=truth.robot.y, yaw=truth.robot.yaw,
             object_x=truth.object.x, object_y=truth.object.y, object_yaw=truth.object.yaw,
             goal_x=truth.goal_camera.x, goal_y=truth.goal_camera.y, goal_yaw=truth.goal_camera.yaw,
             position_error_m=math.hypot(truth.t_x, truth.t_y),
             heading_error_deg=abs(math.degrees(truth.theta)), visible=truth.object_visible,
             camera_x=truth.camera.x, camera_y=truth.camera.y, camera_yaw=truth.camera.yaw,
-            hidden=truth.object_hidden))
+            hidden=truth.object_hidden)
+        if self.samples and _object_moved(self.samples[-1], sample):
+            self._object_moved_ns = stamp
+        self.samples.append(sample)
 
     def add_pose(self, pose: RelativePoseEstimate) -> None:
         self.poses += 1
@@ -164,9 +167,7 @@ class RunScore:
         """Times when the object moved or was out of view, each extended by event_settle_s."""
         windows: list[tuple[float, float]] = []
         for previous, sample in zip(self.samples, self.samples[1:]):
-            moved = (abs(sample.object_x - previous.object_x) + abs(sample.object_y - previous.object_y)
-                     + abs(sample.object_yaw - previous.object_yaw)) > 1e-9
-            if moved or not sample.visible:
+            if _object_moved(previous, sample) or not sample.visible:
                 end = sample.t_s + self.event_settle_s
                 if windows and previous.t_s <= windows[-1][1]:
                     windows[-1] = (windows[-1][0], end)
@@ -295,9 +296,7 @@ class RunScore:
         """Simulation time when the object last moved (0 if it never did)."""
         last = 0.0
         for previous, sample in zip(self.samples, self.samples[1:]):
-            moved = (abs(sample.object_x - previous.object_x) + abs(sample.object_y - previous.object_y)
-                     + abs(sample.object_yaw - previous.object_yaw))
-            if moved > 1e-9:
+            if _object_moved(previous, sample):
                 last = sample.t_s
         return last
 
@@ -318,7 +317,10 @@ class RunScore:
         where the camera was when the object last moved (or at the start) to where the goal ended."""
         if not self.samples:
             return None
-        since = self.last_object_motion_s()
+        return self._floor_from(self.last_object_motion_s())
+
+    def _floor_from(self, since: float) -> float:
+        """Turn–drive–turn from where the camera was at `since` to where the goal ended."""
         start = next(sample for sample in self.samples if sample.t_s >= since)
         goal = self.samples[-1]
         return turn_drive_turn(Pose2D(start.camera_x, start.camera_y, start.camera_yaw),
@@ -343,10 +345,7 @@ class RunScore:
         since = self.last_event_s()
         if parked < since:
             return self.park_time_ratio()
-        start = next(sample for sample in self.samples if sample.t_s >= since)
-        goal = self.samples[-1]
-        floor = turn_drive_turn(Pose2D(start.camera_x, start.camera_y, start.camera_yaw),
-                                Pose2D(goal.goal_x, goal.goal_y, goal.goal_yaw), MotionLimits()).total_s
+        floor = self._floor_from(since)
         if floor <= 0.0:
             return None
         return (parked - since) / floor

@@ -98,15 +98,6 @@ def _percentile(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
-def _after_event_ratio(summary: dict[str, Any]) -> float | None:
-    """The scorer's ratio after the last event; for a run that stayed parked through the object's last
-    hiding, the ratio after its last move (summaries written before the scorer said so themselves)."""
-    parked, event = summary.get("time_to_park_s"), summary.get("last_event_s")
-    if parked is not None and event is not None and parked < event:
-        return summary.get("time_to_park_over_reference")
-    return summary.get("time_to_park_over_reference_after_event")
-
-
 def run_record(seed: int, summary: dict[str, Any], options: SuiteOptions) -> dict[str, Any]:
     acted = summary.get("acted_on_error") or {}
     near = summary.get("acted_on_error_near_goal") or {}
@@ -125,7 +116,7 @@ def run_record(seed: int, summary: dict[str, Any], options: SuiteOptions) -> dic
             "docked": bool(position is not None and position <= 0.05 and summary.get("time_to_rest_s") is not None),
             "reference_time_s": summary.get("reference_time_s"),
             "park_over_reference": summary.get("time_to_park_over_reference"),
-            "park_over_reference_after_event": _after_event_ratio(summary),
+            "park_over_reference_after_event": summary.get("time_to_park_over_reference_after_event"),
             "final_position_mm": None if position is None else 1e3 * position,
             "final_heading_deg": heading,
             "acted_position_mm_p99": acted.get("position_mm_p99"), "acted_position_mm_max": acted.get("position_mm_max"),

@@ -108,13 +108,12 @@ def run_controller(config_path: Path, settings: ZenohSettings) -> int:
                 if decision.acted_on is not None:
                     pose = decision.acted_on
                 z = chained_state_from_pose(pose)
+                moved = decision.moved or Pose2D(0.0, 0.0, 0.0)  # recorded for replay-cores (0 when not used)
                 states.publish(ControllerState(
                     header=states.header(source_stamp_ns=decision.camera_stamp_ns), law=law.name,
                     mode=decision.mode, z0=z.z0, z1=z.z1, z2=z.z2, v=decision.command.v,
                     omega=decision.command.omega, detail=decision.detail,
-                    odometry_used=decision.moved is not None,
-                    **({} if decision.moved is None else {"moved_x": decision.moved.x, "moved_y": decision.moved.y,
-                                                          "moved_yaw": decision.moved.yaw})))
+                    odometry_used=decision.moved is not None, moved_x=moved.x, moved_y=moved.y, moved_yaw=moved.yaw))
                 if decision.mode != previous_mode:
                     node.log.info("mode %s %s", decision.mode.value, decision.detail)
                     if decision.mode is ControllerMode.FAILED:

@@ -224,8 +224,8 @@ class TimedParameters:
         if not (0.0 <= self.motion_delay_s <= 2.0 and self.steer_min_distance >= 0 and self.pursuit_min_distance >= 0
                 and self.restart_factor >= 1.0
                 and 0.0 <= self.restart_dwell_s < math.inf):
-            raise ValueError("motion_delay_s in [0, 2] s, steer_min_distance ≥ 0, restart_factor ≥ 1, "
-                             "restart_dwell_s ≥ 0 and finite")
+            raise ValueError("motion_delay_s in [0, 2] s, steer_min_distance and pursuit_min_distance ≥ 0, "
+                             "restart_factor ≥ 1, restart_dwell_s ≥ 0 and finite")
         if self.noise_xy < 0 or self.noise_theta < 0:
             raise ValueError("noise levels must be ≥ 0")
         if not self.backoff_exit_slack > self.backoff_enter_slack:
