@@ -126,6 +126,49 @@ def test_a_track_pushed_off_its_point_is_dropped_not_followed(model, trajectory)
     assert np.mean(errors < 3.0) >= 0.95
 
 
+def occluded(image: np.ndarray, box: tuple[int, int, int, int], seed: int) -> np.ndarray:
+    """The image with a textured occluder (a nearer object: its own texture, its own motion) over box."""
+    x0, y0, x1, y1 = box
+    texture = np.random.default_rng(seed).integers(0, 256, ((y1 - y0) // 6 + 1, (x1 - x0) // 6 + 1), np.uint8)
+    covered = image.copy()
+    covered[y0:y1, x0:x1] = np.kron(texture, np.ones((6, 6), np.uint8))[:y1 - y0, :x1 - x0]
+    return covered
+
+
+@pytest.mark.parametrize("forward_backward_every", [1, 3])
+def test_tracks_an_occluder_slides_over_are_dropped_within_the_checks_period(
+        model, trajectory, forward_backward_every: int) -> None:  # noqa: ANN001
+    """A nearer object slides over part of the bed (parallax: 5 px a frame against the bed's 1-2 px).
+
+    What the occluder covers cannot be seen: a correspondence inside it follows the occluder. The
+    tracks there must be gone within the checks' period (forward-backward and descriptor checks on
+    every 3rd frame, the verification on every frame), and what is reported stays true.
+    """
+    poses, images = trajectory
+    settings = TrackingSettings(forward_backward_every=forward_backward_every, reanchor_frames=0)
+    tracker = TrackingMatcher(FeatureMatcher.for_model(model), settings)
+    first = tracker.match(images[0], CAMERA)
+    low, high = first.pixels.min(axis=0), first.pixels.max(axis=0)
+    width = int((high[0] - low[0]) / 3)
+    period = 3  # the default checks run on every 3rd frame
+    wrong_inside, wrong_share = [], []
+    for k in range(1, 25):
+        left = int(high[0]) - 5 * k  # enters from the right of the bed, moving left
+        box = (max(left, 0), int(low[1]) - 10, min(left + width, 639), int(high[1]) + 10)
+        result = tracker.match(occluded(images[k], box, seed=k), CAMERA)
+        assert not result.lost and result.mode is not MatchMode.FULL
+        errors = errors_px(model, result, poses[k])
+        u, v = result.pixels.T
+        inside = (u >= box[0] - 2) & (u <= box[2] + 2) & (v >= box[1]) & (v <= box[3])
+        if k > period:  # the first frames over the moving edge are the checks' to catch
+            wrong_inside.append(int((inside & (errors > 3.0)).sum()))
+            wrong_share.append(float(np.mean(errors > 3.0)))
+    print(f"forward-backward every {forward_backward_every}: wrong tracks inside the occluder per frame "
+          f"{wrong_inside}; share of wrong correspondences, worst frame {max(wrong_share):.3f}")
+    assert max(wrong_inside) <= 2
+    assert max(wrong_share) <= 0.03
+
+
 def test_a_jump_falls_back_to_full_matching_and_a_blank_frame_is_lost(model, trajectory) -> None:  # noqa: ANN001
     poses, images = trajectory
     tracker = TrackingMatcher(FeatureMatcher.for_model(model))

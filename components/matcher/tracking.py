@@ -7,10 +7,14 @@ previous frame already says where every matched model point is, so a frame
 costs a few milliseconds:
 
 1. **Follow** each matched point with pyramidal Lucas–Kanade optical flow
-   (OpenCV's calcOpticalFlowPyrLK) from the previous frame, and back again: a
-   point whose backward track does not return within `forward_backward_px` of
-   where it started is dropped (the forward–backward check of Kalal et al.,
-   2010: an occluded or ambiguous patch does not track both ways).
+   (OpenCV's calcOpticalFlowPyrLK) from the previous frame, and on every
+   `forward_backward_every`-th tracked frame back again: a point whose backward
+   track does not return within `forward_backward_px` of where it started is
+   dropped (the forward–backward check of Kalal et al., 2010: an occluded or
+   ambiguous patch does not track both ways).  The backward pass costs as much
+   as the forward one and, on the shipped scenes, drops 3 tracks in 10 000: by
+   default it runs with the descriptor check (step 2), and the verification
+   (step 3) guards every frame between.
 2. **Check each track against its model point**, not against the previous
    frame: the point is described again at its tracked position (no detection:
    the descriptor is computed at that pixel with the size, angle and pyramid
@@ -20,7 +24,7 @@ costs a few milliseconds:
    drift cannot accumulate: every surviving track is tied to the model.  It
    runs on every `describe_every`-th tracked frame (ORB's pyramid over the
    tracks' region is most of a tracked frame's cost); between, the
-   forward–backward check and the verification guard every frame.
+   verification guards every frame.
 3. **Verify** the tracks geometrically exactly as full matching does
    (planar-motion RANSAC against the model's normalised points, geometry.py).
 4. **Top up** when fewer than `top_up_below` × the tracks of the last full
@@ -88,6 +92,8 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     window_px, pyramid_levels: Lucas–Kanade's window and pyramid depth (the largest
         motion followed is about window × 2^levels pixels between frames).
     forward_backward_px: a track must come back this close to where it started.
+    forward_backward_every: the backward pass runs on every this-many-th tracked frame (1: every
+        frame); with describe_every equal, on the same frames as the descriptor check.
     max_descriptor_distance: a track's descriptor at its new position against its model
         point's (Hamming bits for ORB, L2 for SIFT); 0 turns the check off.
     descriptor_margin: ... and no more than this above the distance it had when it was
@@ -104,13 +110,14 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         in the frame that starts it, its result merged at the next: the same steps, deterministic).
     max_tracks: at most this many points are followed (0: all), a well-spread subset (spread_subset).
     describe_every: the descriptor check (step 2) runs on every this-many-th tracked frame (1: every
-        frame); between, the forward-backward check and the verification guard each frame.
+        frame); between, the verification guards each frame.
     """
 
     enabled: bool = True
     window_px: Annotated[int, msgspec.Meta(ge=5, le=63)] = 11
     pyramid_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 3
     forward_backward_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
+    forward_backward_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 3
     max_descriptor_distance: Annotated[float, msgspec.Meta(ge=0.0)] = 64.0
     descriptor_margin: Annotated[float, msgspec.Meta(ge=0.0)] = 16.0
     descriptor_floor: Annotated[float, msgspec.Meta(ge=0.0)] = 32.0
@@ -304,9 +311,10 @@ class TrackingMatcher:
 
         assert self._tracks is not None and self._previous is not None
         settings = self.settings
-        tracks = self._follow(self._tracks, self._previous, gray)
-        followed = time.perf_counter()
         self._tracked_frames += 1
+        round_trip = self._tracked_frames % settings.forward_backward_every == 0
+        tracks = self._follow(self._tracks, self._previous, gray, round_trip=round_trip)
+        followed = time.perf_counter()
         if self._tracked_frames % settings.describe_every == 0:
             tracks = self._check_descriptors(tracks, gray)
         described = time.perf_counter()
@@ -433,8 +441,9 @@ class TrackingMatcher:
         self._motion_model = result.model if result.verified else None
         return result.inliers, result.verified
 
-    def _follow(self, tracks: Tracks, previous: npt.NDArray[np.uint8], gray: npt.NDArray[np.uint8]) -> Tracks:
-        """Forward–backward Lucas–Kanade; tracks that fail either way, or leave the image, are dropped."""
+    def _follow(self, tracks: Tracks, previous: npt.NDArray[np.uint8], gray: npt.NDArray[np.uint8], *,
+                round_trip: bool = True) -> Tracks:
+        """Lucas–Kanade, forward and (round_trip) back; tracks that fail either way, or leave the image, are dropped."""
         import cv2
 
         if len(tracks) == 0:
@@ -451,16 +460,17 @@ class TrackingMatcher:
         start = (tracks.pixels.astype(np.float32) - origin).reshape(-1, 1, 2)
         forward, status, _ = cv2.calcOpticalFlowPyrLK(before, after, start, None, winSize=window,
                                                       maxLevel=settings.pyramid_levels, criteria=self._criteria)
-        backward, back_status, _ = cv2.calcOpticalFlowPyrLK(after, before, forward, None, winSize=window,
-                                                            maxLevel=settings.pyramid_levels,
-                                                            criteria=self._criteria)
+        keep = status.ravel() == 1
+        if round_trip:
+            backward, back_status, _ = cv2.calcOpticalFlowPyrLK(after, before, forward, None, winSize=window,
+                                                                maxLevel=settings.pyramid_levels,
+                                                                criteria=self._criteria)
+            returned = np.linalg.norm(backward.reshape(-1, 2) - start.reshape(-1, 2), axis=1)
+            keep &= (back_status.ravel() == 1) & (returned <= settings.forward_backward_px)
         forward = forward.reshape(-1, 2).astype(np.float64) + origin
-        round_trip = np.linalg.norm(backward.reshape(-1, 2) - start.reshape(-1, 2), axis=1)
         # Inside the crop (and so the frame), off its margin: a track at the crop's edge ran out of it.
-        inside = (forward[:, 0] >= x0 + 1) & (forward[:, 0] <= x1 - 2) & (forward[:, 1] >= y0 + 1) & \
+        keep &= (forward[:, 0] >= x0 + 1) & (forward[:, 0] <= x1 - 2) & (forward[:, 1] >= y0 + 1) & \
             (forward[:, 1] <= y1 - 2)
-        keep = (status.ravel() == 1) & (back_status.ravel() == 1) & \
-            (round_trip <= settings.forward_backward_px) & inside
         return tracks.subset(keep).moved_to(forward[keep])
 
     def _check_descriptors(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
