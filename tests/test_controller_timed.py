@@ -157,6 +157,24 @@ def test_selected_by_the_config_and_bad_input_is_a_clear_error() -> None:
     assert law.mode is ControllerMode.IDLE and law.estimate is None
 
 
+def test_it_is_called_parked_only_at_rest_on_the_goal_and_then_it_stays_parked() -> None:
+    """The law stops on the pose predicted through the commands in flight, and a drive that does not follow
+    the delay model exactly leaves the robot short of it. Parked is said once nothing is in flight and the
+    pose stayed on the goal (settling, published as the final rotation): over the spread no park is followed
+    by a move (before settling, random06 left its park 0.4 s later and parked again), all in view."""
+    left = []
+    for seed, (name, start) in enumerate({**SHIPPED_STARTS, **random_starts(40)}.items()):
+        controller, limits = make_law("timed", CONDITIONS)
+        modes: list[ControllerMode] = []
+        run = simulate_parking(controller, limits, start, GOAL, CONDITIONS, seed=seed,
+                               on_step=lambda t, pose, command: modes.append(controller.mode))
+        assert run["park_s"] is not None and run["worst_object_bearing_deg"] < CAMERA_HALF_FOV_DEG, name
+        assert ControllerMode.PARKED in modes, name
+        if set(modes[modes.index(ControllerMode.PARKED):]) != {ControllerMode.PARKED}:
+            left.append(name)
+    assert left == []
+
+
 def test_every_start_near_the_goal_parks_without_a_limit_cycle() -> None:
     # 0.1–1 m behind the goal, 0.3–0.8 m to either side, heading at the object ±30°: where the view's
     # clamp brings the robot in beside the goal and it must re-approach (twice as far each time).

@@ -46,7 +46,10 @@ towards the object, y to the left, heading φ; the goal at the origin):
    what a parked robot tolerates (`restart_factor`·`park_xy`) that no view-keeping aim can fix is
    accepted and the robot turns onto the heading where it stands; the final rotation on the spot once the position is
    within the zero threshold (`park_xy`, or 3σ of the filtered pose if larger),
-   rest-to-rest and never overshooting; parked within the thresholds, restarted beyond
+   rest-to-rest and never overshooting; stopped within the thresholds, it settles (published as the
+   final rotation) and is parked once no command is in flight and the pose stayed within them for
+   `settling_s` (the stop is decided on the pose predicted through the commands in flight: a drive
+   slower than `motion_delay_s` leaves it short, and settling finishes the turn first); restarted beyond
    `restart_factor` times them for `restart_dwell_s` (at once when the filter says the object moved).
 5. Room: at the start of an approach (after a reset, a park or a jump of the pose),
    if the robot, heading as steeply towards the axis as the view allows, would meet the
@@ -118,6 +121,7 @@ class TimedPhase(enum.Enum):
     FINAL_ROTATION = "final_rotation"
     BACKING_OFF = "backing_off"
     REAPPROACH = "reapproach"  # missed the goal sideways by millimetres: reverse a little, aim again
+    SETTLING = "settling"  # stopped on the goal: parked once the robot is at rest there (published as final rotation)
     PARKED = "parked"
 
 
@@ -130,6 +134,7 @@ _PUBLISHED_MODE = {
     TimedPhase.FINAL_ROTATION: ControllerMode.FINAL_ROTATION,
     TimedPhase.BACKING_OFF: ControllerMode.BACKING_OFF,
     TimedPhase.REAPPROACH: ControllerMode.BACKING_OFF,
+    TimedPhase.SETTLING: ControllerMode.FINAL_ROTATION,
     TimedPhase.PARKED: ControllerMode.PARKED,
 }
 
@@ -179,6 +184,12 @@ class TimedParameters:
     # parked → in Γ → final rotation → parked three times in 0.5 s), a moved bed stays beyond them (and
     # the filter's MOVED restarts at once).
     restart_dwell_s: float = 0.4
+    # On the goal, the robot is stopped and "parked" only once no command is in flight and the pose stayed on
+    # the goal for settling_s more: the law stops on the pose predicted through the commands in flight, and a
+    # drive slower than motion_delay_s says leaves the robot short of it (suite seed 32: stopped at 0.64°
+    # predicted to reach 0°, at rest at 0.35°, beyond the restart threshold: parked → in Γ → final rotation
+    # → parked 0.5 s later, in 4 runs of 40). Settling finishes the turn before it is called parked.
+    settling_s: float = 0.1
     # Parked, while the object is being moved (its pose changed by more than moving_xy / moving_theta over
     # moving_window_s, the robot at rest) the robot waits for it to stop, for at most max_moving_hold_s: a
     # plan made against a bed on the move is made for a goal that is not there (suite seed 5 chose a
@@ -223,9 +234,9 @@ class TimedParameters:
             raise ValueError("view_half_angle must be below 90°")
         if not (0.0 <= self.motion_delay_s <= 2.0 and self.steer_min_distance >= 0 and self.pursuit_min_distance >= 0
                 and self.restart_factor >= 1.0
-                and 0.0 <= self.restart_dwell_s < math.inf):
+                and 0.0 <= self.restart_dwell_s < math.inf and 0.0 <= self.settling_s < math.inf):
             raise ValueError("motion_delay_s in [0, 2] s, steer_min_distance and pursuit_min_distance ≥ 0, "
-                             "restart_factor ≥ 1, restart_dwell_s ≥ 0 and finite")
+                             "restart_factor ≥ 1, restart_dwell_s and settling_s ≥ 0 and finite")
         if self.noise_xy < 0 or self.noise_theta < 0:
             raise ValueError("noise levels must be ≥ 0")
         if not self.backoff_exit_slack > self.backoff_enter_slack:
@@ -295,6 +306,7 @@ class TimedController:
         self._driving_straight = False
         self._fresh_approach = True
         self._beyond_parked_s = 0.0  # how long the parked robot's pose has been beyond the restart thresholds
+        self._settled_s = 0.0  # settling: how long the robot has been on the goal with no command in flight
         self._parked_clock_s = 0.0
         self._parked_poses: deque[tuple[float, RelativePose]] = deque()  # (clock, estimate) while parked
         self._moving_hold_s = 0.0
@@ -403,12 +415,11 @@ class TimedController:
 
         if phase is TimedPhase.PARKED:
             return self._enter(TimedPhase.PARKED, STOP)  # step() lets it leave (_stays_parked)
-        if heading <= t.zero_theta and (
-            position <= t.zero_xy or (phase is TimedPhase.FINAL_ROTATION and position <= t.goal_xy)
-        ):
-            return self._enter(TimedPhase.PARKED, STOP)
+        turning_on_goal = phase in (TimedPhase.FINAL_ROTATION, TimedPhase.SETTLING) and position <= t.goal_xy
+        if heading <= t.zero_theta and (position <= t.zero_xy or turning_on_goal):
+            return self._settle(dt)
 
-        if position <= t.zero_xy or (phase is TimedPhase.FINAL_ROTATION and position <= t.goal_xy):
+        if position <= t.zero_xy or turning_on_goal:
             return self._final_rotation(pose, dt)
 
         along = -robot.x  # distance behind the goal on its axis
@@ -474,6 +485,17 @@ class TimedController:
         omega = rest_to_rest_rate(heading_error, dt, min(p.omega_max, k_heading * abs(heading_error)),
                                   p.braking_fraction * p.alpha_max, p.settle_periods)  # fmt: skip
         return self._enter(TimedPhase.CLOSING_IN if closing_in else TimedPhase.APPROACHING, Command(speed, omega))
+
+    def _settle(self, dt: float) -> Command:
+        """Stopped on the goal: parked once nothing is in flight and the pose stayed there settling_s more."""
+        in_flight = any(command != STOP for _, command in self._delayed.in_flight())
+        if self._phase is not TimedPhase.SETTLING or in_flight:
+            self._settled_s = 0.0
+        else:
+            self._settled_s += dt
+        if self._settled_s >= self.params.settling_s and not in_flight:
+            return self._enter(TimedPhase.PARKED, STOP)
+        return self._enter(TimedPhase.SETTLING, STOP)
 
     def _stays_parked(self, pose: RelativePose, dt: float) -> bool:
         """Parked within the restart thresholds, or beyond them for less than restart_dwell_s."""
@@ -589,7 +611,7 @@ class TimedController:
             self._backoff_spent = False
             self._fresh_approach = True
             return None
-        near_the_end = self._phase in (TimedPhase.FINAL_ROTATION, TimedPhase.REAPPROACH)
+        near_the_end = self._phase in (TimedPhase.FINAL_ROTATION, TimedPhase.SETTLING, TimedPhase.REAPPROACH)
         # Decided at the start of an approach (after a reset, a park or a jump of the pose); once under way,
         # only a hopeless lack of room turns it back (the view's edge curves the path, so the slack shrinks).
         threshold = p.backoff_enter_slack - (0.0 if self._fresh_approach else p.backoff_late_margin)
