@@ -8,7 +8,9 @@
   `components/closed_loop/` (the simulated run and its scorer) and every
   component's `bench.py`.  `components/cli.py` discovers every command.
 - `components/closed_loop/replay_cores.py` (a recorded run through the estimator
-  and controller cores) may also import those two components.
+  and controller cores) may also import those two components, and
+  `components/closed_loop/same_frames.py` (a recorded run's frames matched in full)
+  the matcher and the estimator.
 
 `python -m tests.import_contract [ROOT]` prints each violation and exits 1 if there is one;
 tests/test_import_contract.py runs it on the repository and on a tree with a
@@ -28,6 +30,8 @@ HARNESS_EXTRAS = ("sim", "components.launcher")
 # cores and compares their outputs with the recorded ones: a system harness that needs those
 # two components, and only that module of closed_loop.
 CORE_REPLAY = (("components", "closed_loop", "replay_cores.py"), ("components.estimator", "components.controller"))
+# Full matching on a recorded run's frames against the pose the run estimated: the matcher and estimator cores.
+SAME_FRAMES = (("components", "closed_loop", "same_frames.py"), ("components.estimator", "components.matcher"))
 
 
 @dataclass(frozen=True)
@@ -83,8 +87,9 @@ def allowed(module_parts: tuple[str, ...], imported: str) -> bool:
     if _within(imported, "interfaces") or _within(imported, own):
         return True
     harness = module_parts[1] == "closed_loop" or module_parts[-1] == "bench.py"
-    if tuple(module_parts) == CORE_REPLAY[0] and any(_within(imported, core) for core in CORE_REPLAY[1]):
-        return True
+    for module, cores in (CORE_REPLAY, SAME_FRAMES):
+        if tuple(module_parts) == module and any(_within(imported, core) for core in cores):
+            return True
     return harness and any(_within(imported, extra) for extra in HARNESS_EXTRAS)
 
 

@@ -29,6 +29,7 @@ import pytest
 from mcap.reader import make_reader
 
 from components.closed_loop.replay_cores import replay_cores
+from components.closed_loop.same_frames import compare_on_recording
 from components.recorder.json_view import check_foxglove_schema
 from interfaces import wire
 from tests.protobuf_wire import bytes_field
@@ -179,6 +180,19 @@ def test_offline_replay_of_estimator_and_controller_reproduces_the_recorded_comm
     result = replay_cores(recorded_run["out"] / "run.mcap")  # type: ignore[operator]
     assert result.poses_compared > 50 and result.steps_compared > 50 and result.commands_compared > 50
     assert result.identical, result.text()
+
+
+def test_full_matching_on_the_recorded_frames_is_scored_beside_the_loops_own_pose(
+        recorded_run: dict[str, object]) -> None:
+    """`objservo same-frames`: every frame the estimator answered, matched in full again, on the same truth."""
+    comparison = compare_on_recording(recorded_run["out"] / "run.mcap")  # type: ignore[operator]
+    loop, full = comparison["loop"], comparison["full"]
+    assert comparison["compared"] > 100 and loop["samples"] == full["samples"] == comparison["compared"]
+    assert comparison["only_loop_valid"] + comparison["only_full_valid"] <= 0.05 * comparison["frames"]
+    # Both are poses of start_left's frames against the simulator's truth: millimetres, not centimetres.
+    for errors in (loop, full):
+        assert errors["position_mm_p50"] < 5.0 and errors["position_mm_p99"] < 15.0, errors
+        assert errors["heading_deg_p99"] < 0.3, errors
 
 
 def _node_packages() -> Path:

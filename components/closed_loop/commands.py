@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -126,6 +127,27 @@ def _run_replay_cores(args: argparse.Namespace) -> int:
         raise SystemExit(f"objservo replay-cores: {error}") from None
     print(result.text())
     return 0 if result.identical else 1
+
+
+def _configure_same_frames(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("files", type=Path, nargs="+", metavar="FILE",
+                        help="recordings with their configs attached (objservo sim's run.mcap)")
+    parser.add_argument("--json", action="store_true", help="print one JSON document instead of the table")
+
+
+def _run_same_frames(args: argparse.Namespace) -> int:
+    from components.closed_loop.same_frames import compare_on_recording, format_markdown, no_worse
+
+    results = []
+    for path in args.files:
+        try:
+            comparison = compare_on_recording(path)
+        except (ValueError, OSError) as error:
+            raise SystemExit(f"objservo same-frames: {error}") from None
+        comparison["no_worse"] = no_worse(comparison)
+        results.append(comparison)
+    print(json.dumps({"same_frames": results}, indent=2) if args.json else format_markdown(results))
+    return 0
 
 
 def _configure_teach_back(parser: argparse.ArgumentParser) -> None:
@@ -289,6 +311,8 @@ def register(registry) -> None:  # noqa: ANN001 - components.cli.CommandRegistry
                  "DIR/fleet.json", _configure_fleet, _run_fleet)
     registry.add("sim-score", "score a simulated run from ground truth (the process that ends `objservo sim`)",
                  _configure_score, _run_score)
+    registry.add("same-frames", "the pose a recorded run estimated against full matching on the very same "
+                 "frames, both scored against the ground truth", _configure_same_frames, _run_same_frames)
     registry.add("replay-cores", "feed a recorded run's inputs through the estimator and controller cores and compare "
                  "their outputs with the recorded ones, bit for bit", _configure_replay_cores, _run_replay_cores)
     registry.add("sim-teach-back", "two-view teaching in simulation: back the robot from the goal under its "
