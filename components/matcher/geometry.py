@@ -138,7 +138,10 @@ def verify_planar_motion(reference_xy: FloatArray, query_xy: FloatArray, fx: flo
         refit_inliers = _distance_px(refit_residual, refit_gradient) <= threshold_px
         if refit_inliers.sum() < inliers.sum():
             break
+        converged = np.array_equal(refit_inliers, inliers)
         model, inliers, residual, gradient = refit, refit_inliers, refit_residual, refit_gradient
+        if converged:  # the same inliers again: they are the verdict; more reweighting would only polish e
+            break
     residuals = _distance_px(residual, gradient)
     return VerificationResult(inliers, residuals, model, verified=True)
 
