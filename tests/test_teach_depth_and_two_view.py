@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from components.matcher import synthetic
+from components.matcher.geometry import verify_planar_motion
 from components.matcher.teach.core import TeachError, TeachSettings, teach_two_view, teach_with_depth
 from components.matcher.teach.depth import DepthImageError, load_depth_png
 from components.matcher.teach.region import RegionError, mask_from_box, parse_box
@@ -20,6 +21,7 @@ from components.matcher.teach.two_view import (
     camera_motion_from_odometry,
     check_baseline,
     depth_straight_back_y,
+    motion_from_epipolar_model,
     odometry_pose_at,
     straight_back,
     triangulate_planar,
@@ -166,6 +168,47 @@ def test_two_view_teaching_recovers_depth_without_a_depth_sensor(goal: synthetic
     assert abs(float(error.mean())) < 0.005 and float(np.sqrt(np.mean(error**2))) < 0.03
     assert float(np.abs(error).max()) < 0.25
     assert model.provenance["baseline_m"] == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("motion", [RelativePose(0.0, 0.6, 0.0), RelativePose(math.radians(-0.45), 0.6, 0.002),
+                                    RelativePose(math.radians(2.0), 0.4, -0.03)])
+def test_the_motion_between_the_views_is_read_from_the_matches_and_scaled_by_the_odometry(
+        motion: RelativePose) -> None:
+    """Rotation and direction of travel from the planar-motion model of noisy matches (0.3 px); only the
+    baseline's length from the odometry, which here says straight back by the true length."""
+    points = _points(400, seed=4)
+    moved = points @ rotation_about_camera_z(motion.theta).T + [motion.t_x, motion.t_y, 0.0]
+    rng = np.random.default_rng(5)
+    reference = _normalized(points) + rng.normal(0, 0.3 / 600.0, (len(points), 2))
+    second = _normalized(moved) + rng.normal(0, 0.3 / 600.0, (len(points), 2))
+    fit = verify_planar_motion(reference, second, 600.0, 600.0)
+    odometry = straight_back(math.hypot(motion.t_x, motion.t_y))
+    seen = motion_from_epipolar_model(fit.model, odometry)
+    assert seen is not None
+    assert abs(math.degrees(seen.theta - motion.theta)) < 0.05  # 0.45° unseen broke teaching
+    assert math.hypot(seen.t_x, seen.t_y) == pytest.approx(math.hypot(motion.t_x, motion.t_y))
+    assert math.degrees(abs(math.atan2(seen.t_y, seen.t_x) - math.atan2(motion.t_y, motion.t_x))) < 0.5
+    assert motion_from_epipolar_model([0.0, 0.0, 0.3, 0.2], odometry) is None  # no translation to read
+
+
+def test_two_view_teaching_takes_the_yaw_the_odometry_missed_from_the_images(goal: synthetic.RenderedView) -> None:
+    """The drive back turned the camera 0.45° (wheel slip) while the odometry says straight back: the
+    simulator's e2e run once taught depths 0.2 m off at p50 from that. The images say the turn."""
+    turned = RelativePose(math.radians(-0.45), 0.5, 0.0)
+    back = synthetic.render_view(SCENE, turned, INTRINSICS, noise_sigma=1.0, seed=2)
+    models = {from_images: teach_two_view(goal.image, back.image, goal.object_mask(), CALIBRATION,
+                                          straight_back(0.5), motion_from_images=from_images)
+              for from_images in (True, False)}
+    rms = {}
+    for from_images, model in models.items():
+        error = model.depths - _true_depth(goal, model.pixels)
+        rms[from_images] = float(np.sqrt(np.mean(error**2)))
+        print(f"motion from the images {from_images}: {len(model)} points, depth error mean "
+              f"{float(error.mean()):+.4f} m, rms {rms[from_images]:.4f} m")
+    model = models[True]
+    assert len(model) > 400 and rms[True] < 0.03
+    assert rms[False] > 2.0 * rms[True]  # with the odometry's motion alone the depths are off
+    assert model.provenance["odometry_motion"]["theta"] == 0.0 and model.provenance["motion"]["theta"] < 0.0
 
 
 def test_baseline_checks_and_odometry_helpers() -> None:

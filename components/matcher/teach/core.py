@@ -28,7 +28,13 @@ import numpy.typing as npt
 
 from components.matcher.teach.depth import DepthTolerance, depth_at_pixels
 from components.matcher.teach.region import bounding_box
-from components.matcher.teach.two_view import TwoViewDepth, check_baseline, triangulate_planar
+from components.matcher.teach.two_view import (
+    BaselineError,
+    TwoViewDepth,
+    check_baseline,
+    motion_from_epipolar_model,
+    triangulate_planar,
+)
 from interfaces.features import FeatureExtractor, FeatureSettings, keypoint_arrays
 from interfaces.frames import RelativePose
 from interfaces.messages import CameraCalibration
@@ -158,11 +164,13 @@ def teach_two_view(image_goal: UInt8Image, image_back: UInt8Image, mask: UInt8Im
                    calibration: CameraCalibration, motion: RelativePose,
                    settings: TeachSettings = TeachSettings(), *, model_id: str | None = None,
                    name: str = "model", provenance: dict[str, Any] | None = None,
-                   matcher_settings: Any = None) -> ReferenceModel:
+                   matcher_settings: Any = None, motion_from_images: bool = True) -> ReferenceModel:
     """A model whose depths are triangulated from a second view after the camera motion `motion`.
 
     motion: (θ, t_x, t_y) mapping goal-view points into the second view,
-    P′ = R(θ)P* + T; straight back by d is two_view.straight_back(d).
+    P′ = R(θ)P* + T; straight back by d is two_view.straight_back(d). With motion_from_images
+    the rotation and the direction of travel are read from the matches and only the length
+    is `motion`'s (odometry misses the yaw that wheel slip puts in; False: `motion` as given).
     The second view is matched against the goal view's candidates with the
     matcher core (ratio, mutual and planar-motion checks).
     """
@@ -185,6 +193,12 @@ def teach_two_view(image_goal: UInt8Image, image_back: UInt8Image, mask: UInt8Im
     camera = pinhole_camera(calibration)
     matches = FeatureMatcher(reference, matcher_settings).match(image_back, camera)
     matched = usable[matches.reference_indices]
+    odometry = motion
+    # The rotation and the direction of travel from the images, the length from the odometry
+    # (two_view.motion_from_epipolar_model): first from the descriptor matches, to track by...
+    if motion_from_images:
+        motion = _motion_seen(candidates.normalized[matched], matches.normalized, camera, odometry,
+                              matcher_settings)
     tracked, back_pixels = track_into_second_view(image_goal, image_back, candidates, usable, matched,
                                                   matches.pixels, motion, calibration)
     candidates.drop(~tracked, DropReason.NOT_MATCHED_IN_SECOND_VIEW)
@@ -192,6 +206,10 @@ def teach_two_view(image_goal: UInt8Image, image_back: UInt8Image, mask: UInt8Im
     second_xy = np.zeros_like(candidates.normalized)
     if has_match.any():
         second_xy[has_match] = normalize_pixels(camera, back_pixels[has_match])
+    if has_match.any() and motion_from_images:
+        # ... then from the tracked points, to a fraction of a pixel, to triangulate with.
+        motion = _motion_seen(candidates.normalized[has_match], second_xy[has_match], camera, odometry,
+                              matcher_settings)
 
     depths = np.zeros(len(candidates))
     sigma = np.full(len(candidates), np.inf)
@@ -207,10 +225,37 @@ def teach_two_view(image_goal: UInt8Image, image_back: UInt8Image, mask: UInt8Im
             uncertain[has_match] = ~(solved.sigma_m <= settings.max_relative_sigma * np.abs(solved.depths))
         candidates.drop(uncertain, DropReason.TRIANGULATION_UNCERTAIN)
     details = {"motion": {"theta": motion.theta, "t_x": motion.t_x, "t_y": motion.t_y},
+               "odometry_motion": {"theta": odometry.theta, "t_x": odometry.t_x, "t_y": odometry.t_y},
                "baseline_m": math.hypot(motion.t_x, motion.t_y), "pixel_sigma": settings.pixel_sigma,
                "second_view_keypoints": matches.keypoints_detected, "second_view_matches": len(matches)}
     return _finish(candidates, depths, sigma, calibration, settings, DepthSource.TWO_VIEW, model_id, name,
                    {**(provenance or {}), **details})
+
+
+def _motion_seen(reference_xy: FloatArray, second_xy: FloatArray, camera: Any, odometry: RelativePose,
+                 settings: Any) -> RelativePose:
+    """The motion between the views the matches' planar-motion model says, scaled to the odometry's baseline;
+    the odometry's own when the matches cannot say (too few, or a motion no straight drive back makes)."""
+    from components.matcher.geometry import verify_planar_motion
+
+    if len(reference_xy) < _MIN_MATCHES_FOR_MOTION:
+        return odometry
+    fit = verify_planar_motion(reference_xy, second_xy, camera.fx, camera.fy,
+                               threshold_px=settings.verification_threshold_px,
+                               iterations=settings.ransac_iterations, seed=settings.seed)
+    if not fit.verified or int(fit.inliers.sum()) < _MIN_MATCHES_FOR_MOTION:
+        return odometry
+    seen = motion_from_epipolar_model(fit.model, odometry)
+    if seen is None:
+        return odometry
+    try:
+        check_baseline(seen)
+    except BaselineError:
+        return odometry
+    return seen
+
+
+_MIN_MATCHES_FOR_MOTION = 20
 
 
 def track_into_second_view(image_goal: UInt8Image, image_back: UInt8Image, candidates: Candidates,

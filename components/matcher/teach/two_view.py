@@ -105,6 +105,29 @@ def triangulate_planar(reference_xy: FloatArray, second_xy: FloatArray, motion: 
 # --- the live "drive back" procedure's arithmetic -----------------------------------
 
 
+def motion_from_epipolar_model(e: Sequence[float], odometry: RelativePose) -> RelativePose | None:
+    """The camera's planar motion a planar-motion epipolar model says, with the odometry's baseline length.
+
+    geometry.verify_planar_motion fits e = (t_y, −t_x, t_x sinθ − t_y cosθ, t_x cosθ + t_y sinθ) up to
+    scale and sign: t ∝ (−e₂, e₁), and (t_x − i t_y)·e^{iθ} = e₄ + i e₃ gives θ whatever the scale. The
+    images fix the rotation and the direction of travel; only the length, which no pair of images can
+    give, is the odometry's (its sign picks the direction along ±t). Wheel odometry misses a yaw
+    that the wheels' slip puts in: the simulator's drive back turned the camera 0.05–0.45° while its
+    odometry said 0.01°, and at 0.45° the depths triangulated with the odometry's motion were 0.2 m off
+    at p50 (258 points kept of ~1600). None when e has no translation to read (|t| ≈ 0).
+    """
+    e1, e2, e3, e4 = (float(v) for v in e)
+    direction = complex(-e2, e1)
+    if abs(direction) < 1e-9 * max(1.0, abs(complex(e3, e4))):
+        return None
+    theta = float(np.angle(complex(e4, e3) / direction.conjugate()))
+    length = math.hypot(odometry.t_x, odometry.t_y)
+    unit = direction / abs(direction)
+    if unit.real * odometry.t_x + unit.imag * odometry.t_y < 0.0:
+        unit = -unit
+    return RelativePose(theta, length * unit.real, length * unit.imag)
+
+
 def odometry_pose_at(stamps_ns: Sequence[int], poses: Sequence[Pose2D], stamp_ns: int) -> Pose2D:
     """The odometry pose at `stamp_ns`, linearly interpolated between the two samples around it.
 
