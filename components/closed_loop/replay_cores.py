@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import tempfile
 from collections import defaultdict
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,24 +72,32 @@ class CoreReplay:
         return "\n".join(lines)
 
 
-def _read(path: Path) -> tuple[dict[str, list[msgspec.Struct]], dict[str, bytes]]:
-    by_topic: dict[str, list[msgspec.Struct]] = defaultdict(list)
-    attachments: dict[str, bytes] = {}
-    wanted = ("matcher/correspondences", "camera/calibration", "estimator/pose", "controller/state",
-              "controller/cmd_vel")
+def recorded_messages(path: Path, topics: tuple[str, ...]) -> Iterator[tuple[str, msgspec.Struct]]:
+    """The recording's exact (msgpack) messages on `topics` (a key's last two segments), in log order."""
     with open(path, "rb") as stream:
-        reader = make_reader(stream)
-        for _schema, channel, message in reader.iter_messages(log_time_order=True):
+        for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=True):
             topic = "/".join(channel.topic.split("/")[-2:])
-            if channel.message_encoding != "msgpack" or topic not in wanted:
+            if channel.message_encoding != "msgpack" or topic not in topics:
                 continue
             encoding = channel.metadata.get("zenoh_encoding", "")
             message_type = wire.message_type_for(encoding)
             if message_type is not None:
-                by_topic[topic].append(wire.decode(message.data, message_type, key=channel.topic, encoding=encoding))
-        for attachment in reader.iter_attachments():
-            attachments[attachment.name] = attachment.data
-    return by_topic, attachments
+                yield topic, wire.decode(message.data, message_type, key=channel.topic, encoding=encoding)
+
+
+def recorded_attachments(path: Path) -> dict[str, bytes]:
+    """The recording's attachments by name (`objservo sim` attaches DIR/config)."""
+    with open(path, "rb") as stream:
+        return {attachment.name: attachment.data for attachment in make_reader(stream).iter_attachments()}
+
+
+def _read(path: Path) -> tuple[dict[str, list[msgspec.Struct]], dict[str, bytes]]:
+    by_topic: dict[str, list[msgspec.Struct]] = defaultdict(list)
+    wanted = ("matcher/correspondences", "camera/calibration", "estimator/pose", "controller/state",
+              "controller/cmd_vel")
+    for topic, message in recorded_messages(path, wanted):
+        by_topic[topic].append(message)
+    return by_topic, recorded_attachments(path)
 
 
 def _same(a: float, b: float) -> bool:

@@ -20,45 +20,24 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from mcap.reader import make_reader
-
+from components.closed_loop.replay_cores import recorded_attachments, recorded_messages
 from components.closed_loop.scoring import RunScore
 from components.estimator.config import EstimatorConfig
 from components.estimator.node import PoseEstimator
 from components.matcher.config import MatcherConfig
 from components.matcher.core import FeatureMatcher
 from interfaces import messages as m
-from interfaces import wire
 from interfaces.calibration_file import pinhole_camera
 from interfaces.config import load_toml_config
 from interfaces.images import image_array
 from interfaces.reference_model import load_model
 
-_TOPICS = ("camera/image", "camera/calibration", "sim/ground_truth", "estimator/pose")
 _NEEDED = ("config/estimator.toml", "config/matcher.toml")
-
-
-def _messages(path: Path, topics: tuple[str, ...]):  # noqa: ANN202 - a generator of (topic, message)
-    """The recording's exact (msgpack) messages on `topics` (their last two key segments), in log order."""
-    with open(path, "rb") as stream:
-        for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=True):
-            topic = "/".join(channel.topic.split("/")[-2:])
-            if channel.message_encoding != "msgpack" or topic not in topics:
-                continue
-            encoding = channel.metadata.get("zenoh_encoding", "")
-            message_type = wire.message_type_for(encoding)
-            if message_type is not None:
-                yield topic, wire.decode(message.data, message_type, key=channel.topic, encoding=encoding)
-
-
-def _attachments(path: Path) -> dict[str, bytes]:
-    with open(path, "rb") as stream:
-        return {attachment.name: attachment.data for attachment in make_reader(stream).iter_attachments()}
 
 
 def compare_on_recording(path: Path) -> dict[str, Any]:
     """The loop's pose and full matching's pose on the same recorded frames, against the truth (module doc)."""
-    attachments = _attachments(path)
+    attachments = recorded_attachments(path)
     missing = [name for name in _NEEDED if name not in attachments]
     if missing:
         raise ValueError(f"{path}: attachments {missing} are missing (record with --attach DIR/config)")
@@ -76,7 +55,7 @@ def compare_on_recording(path: Path) -> dict[str, Any]:
     # First pass: what the loop estimated, and the truths (small); the images are read in the second.
     loop_poses: dict[int, m.RelativePoseEstimate] = {}
     loop, full = RunScore(), RunScore()
-    for topic, message in _messages(path, ("sim/ground_truth", "estimator/pose")):
+    for topic, message in recorded_messages(path, ("sim/ground_truth", "estimator/pose")):
         if topic == "sim/ground_truth":
             loop.add_truth(message)  # type: ignore[arg-type]
             full.add_truth(message)  # type: ignore[arg-type]
@@ -85,7 +64,7 @@ def compare_on_recording(path: Path) -> dict[str, Any]:
 
     frames = only_loop = only_full = neither = 0
     camera = None
-    for topic, message in _messages(path, ("camera/image", "camera/calibration")):
+    for topic, message in recorded_messages(path, ("camera/image", "camera/calibration")):
         if topic == "camera/calibration":
             estimator.set_calibration(message)  # type: ignore[arg-type]
             camera = pinhole_camera(message)  # type: ignore[arg-type]
