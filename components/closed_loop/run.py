@@ -21,8 +21,10 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -127,7 +129,21 @@ def reexec_in_namespace(argv: list[str], why: str = "objservo sim: no SocketCAN 
     inner = ("ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$@\"")
     env = dict(os.environ, **{ENV_IN_NAMESPACE: "1"})
     print(f"{why}; running in a private network namespace (python-can udp_multicast on lo)", flush=True)
-    return subprocess.run(["unshare", *flags, "sh", "-c", inner, "sh", *argv], env=env).returncode
+    child = subprocess.Popen(["unshare", *flags, "sh", "-c", inner, "sh", *argv], env=env)
+    # unshare and sh exec into the command, so the child is the run itself: a SIGTERM or SIGINT sent to
+    # this process alone (systemd, kill) must reach it, or this one ends and the run goes on orphaned with
+    # every component it started (seen: `kill` on an `objservo sim` left the robot's processes running).
+    # Its supervisor takes a repeated signal as the same stop, so Ctrl-C reaching both is harmless.
+    forwarded = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+    if threading.current_thread() is not threading.main_thread():
+        return child.wait()  # only the main thread may take signals; they are its caller's to handle
+    previous = {signum: signal.signal(signum, lambda signum, _frame: child.send_signal(signum))
+                for signum in forwarded}
+    try:
+        return child.wait()
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def _run(command: list[str], what: str) -> None:
