@@ -25,7 +25,7 @@ from components.closed_loop.scoring import RunScore
 from components.estimator.config import EstimatorConfig
 from components.estimator.node import PoseEstimator
 from components.matcher.config import MatcherConfig
-from components.matcher.core import FeatureMatcher
+from components.matcher.core import FeatureMatcher, correspondences_message
 from interfaces import messages as m
 from interfaces.calibration_file import pinhole_camera
 from interfaces.config import load_toml_config
@@ -76,11 +76,7 @@ def compare_on_recording(path: Path) -> dict[str, Any]:
             continue  # a frame the loop skipped (latest-only) or before the calibration: nothing to compare
         frames += 1
         result = matcher.match(image_array(message), camera)
-        correspondences = m.FeatureCorrespondences(
-            header=m.Header(stamp_ns=stamp, source_stamp_ns=stamp, frame_id="camera"), model_id=model.model_id,
-            reference_indices=result.reference_indices.tolist(), pixels=list(map(tuple, result.pixels.tolist())),
-            normalized=list(map(tuple, result.normalized.tolist())), keypoints_detected=result.keypoints_detected,
-            lost=result.lost)
+        correspondences = correspondences_message(result, model, message, m.Header, stamp)
         estimate, problem = estimator.estimate(correspondences)
         if estimate is None or not recorded.valid:
             only_loop += int(recorded.valid)
@@ -88,10 +84,7 @@ def compare_on_recording(path: Path) -> dict[str, Any]:
             neither += int(estimate is None and not recorded.valid)
             continue
         loop.add_pose(recorded)
-        full.add_pose(m.RelativePoseEstimate(
-            header=correspondences.header, theta=estimate.pose.theta, t_x=estimate.pose.t_x, t_y=estimate.pose.t_y,
-            covariance=(0.0,) * 9, inliers=estimate.n_inliers, matches=len(result),
-            rms_reprojection_px=float(estimate.rms_reprojection_px), method=estimator_config.method))
+        full.add_pose(estimator.pose_message(correspondences.header, correspondences, estimate, problem))
     loop_errors, full_errors = loop.estimate_error_summary(), full.estimate_error_summary()
     for summary in (loop_errors, full_errors):
         summary.pop("worst", None)
@@ -100,13 +93,13 @@ def compare_on_recording(path: Path) -> dict[str, Any]:
             "loop": loop_errors, "full": full_errors}
 
 
-def no_worse(comparison: dict[str, Any], slack_mm: float = 0.0, slack_deg: float = 0.0) -> bool:
+def no_worse(comparison: dict[str, Any]) -> bool:
     """Is the loop's estimate no worse than full matching's at p50 and p99, in position and heading?"""
     loop, full = comparison["loop"], comparison["full"]
     if not loop["samples"]:
         return False
-    return all(loop[f"position_mm_{q}"] <= full[f"position_mm_{q}"] + slack_mm
-               and loop[f"heading_deg_{q}"] <= full[f"heading_deg_{q}"] + slack_deg for q in ("p50", "p99"))
+    return all(loop[f"position_mm_{q}"] <= full[f"position_mm_{q}"] and loop[f"heading_deg_{q}"] <= full[f"heading_deg_{q}"]
+               for q in ("p50", "p99"))
 
 
 def format_markdown(comparisons: list[dict[str, Any]]) -> str:

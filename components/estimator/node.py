@@ -27,6 +27,7 @@ from interfaces.messages import (
     CameraCalibration,
     ChainedState,
     FeatureCorrespondences,
+    Header,
     RelativePoseEstimate,
 )
 from interfaces.node import Node
@@ -89,6 +90,18 @@ class PoseEstimator:
         self.last_pose = estimate.pose
         return estimate, ""
 
+    def pose_message(self, header: Header, matches: FeatureCorrespondences, estimate: PoseEstimate | None,
+                     problem: str) -> RelativePoseEstimate:
+        """What `estimate` answered, as published: valid = False (the last pose's numbers) with the reason."""
+        pose = self.last_pose if estimate is None else estimate.pose
+        covariance = (tuple(np.asarray(estimate.covariance, dtype=float).ravel())
+                      if estimate is not None and estimate.covariance is not None else (0.0,) * 9)
+        return RelativePoseEstimate(
+            header=header, theta=pose.theta, t_x=pose.t_x, t_y=pose.t_y, covariance=covariance,  # type: ignore[arg-type]
+            inliers=0 if estimate is None else estimate.n_inliers, matches=len(matches.reference_indices),
+            rms_reprojection_px=0.0 if estimate is None else float(estimate.rms_reprojection_px),
+            method=self.config.method, valid=estimate is not None, status=problem)
+
 
 def run_estimator(config_path: Path, settings: ZenohSettings) -> int:
     config = load_toml_config(config_path, EstimatorConfig)
@@ -113,15 +126,8 @@ def run_estimator(config_path: Path, settings: ZenohSettings) -> int:
                 continue
             estimate, problem = estimator.estimate(matches)
             source = matches.header.source_stamp_ns
-            pose = estimator.last_pose if estimate is None else estimate.pose
-            covariance = (tuple(np.asarray(estimate.covariance, dtype=float).ravel())
-                          if estimate is not None and estimate.covariance is not None else (0.0,) * 9)
-            poses.publish(RelativePoseEstimate(
-                header=poses.header(source_stamp_ns=source, frame_id="camera"),
-                theta=pose.theta, t_x=pose.t_x, t_y=pose.t_y, covariance=covariance,  # type: ignore[arg-type]
-                inliers=0 if estimate is None else estimate.n_inliers, matches=len(matches.reference_indices),
-                rms_reprojection_px=0.0 if estimate is None else float(estimate.rms_reprojection_px),
-                method=config.method, valid=estimate is not None, status=problem))
+            poses.publish(estimator.pose_message(poses.header(source_stamp_ns=source, frame_id="camera"), matches,
+                                                 estimate, problem))
             if estimate is None:
                 node.count("invalid_poses")
                 continue

@@ -30,6 +30,8 @@ import numpy.typing as npt
 
 from components.matcher.geometry import verify_fundamental, verify_planar_motion
 from interfaces.features import FeatureExtractor, FeatureSettings, keypoint_arrays
+from interfaces.messages import FeatureCorrespondences, Image
+from interfaces.reference_model import ReferenceModel
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -117,6 +119,22 @@ class MatchResult:
 
     def __len__(self) -> int:
         return int(self.reference_indices.shape[0])
+
+
+def correspondences_message(result: MatchResult, model: ReferenceModel, image: Image, header_factory,  # noqa: ANN001
+                            stamp_ns: int | None) -> FeatureCorrespondences:
+    """The message of one frame's matches: stamped with the image's source stamp (latency traces to the
+    camera frame); `header_factory(source_stamp_ns=, frame_id=, stamp_ns=)` makes the header (a
+    publisher's, with its sequence number)."""
+    source = image.header.source_stamp_ns or image.header.stamp_ns
+    return FeatureCorrespondences(
+        header=header_factory(source_stamp_ns=source, frame_id="camera", stamp_ns=stamp_ns),
+        model_id=model.model_id,
+        # tolist() converts in C: a Python loop over 300 points cost ~0.5 ms a frame.
+        reference_indices=result.reference_indices.tolist(),
+        pixels=list(map(tuple, result.pixels.tolist())),
+        normalized=list(map(tuple, result.normalized.tolist())),
+        keypoints_detected=result.keypoints_detected, lost=result.lost)
 
 
 class FeatureMatcher:

@@ -18,32 +18,19 @@ from pathlib import Path
 import numpy as np
 
 from components.matcher.config import MatcherConfig
-from components.matcher.core import FeatureMatcher, MatchResult
+from components.matcher.core import FeatureMatcher, MatchResult, correspondences_message
 from components.matcher.tracking import TrackingMatcher
 from interfaces.calibration_file import pinhole_camera
 from interfaces.config import resolve
 from interfaces.images import image_array
 from interfaces.keys import CAMERA_CALIBRATION, CAMERA_IMAGE, MATCHER_CORRESPONDENCES
-from interfaces.messages import CameraCalibration, ComponentHealth, FeatureCorrespondences, Image
+from interfaces.messages import CameraCalibration, ComponentHealth
 from interfaces.node import Node
 from interfaces.reference_model import ReferenceModel, load_model
 from interfaces.session import ZenohSettings
 
 COMPONENT = "matcher"
 GIL_SWITCH_INTERVAL_S = 0.001
-
-
-def correspondences_message(result: MatchResult, model: ReferenceModel, image: Image, header_factory,  # noqa: ANN001
-                            stamp_ns: int | None) -> FeatureCorrespondences:
-    source = image.header.source_stamp_ns or image.header.stamp_ns
-    return FeatureCorrespondences(
-        header=header_factory(source_stamp_ns=source, frame_id="camera", stamp_ns=stamp_ns),
-        model_id=model.model_id,
-        # tolist() converts in C: a Python loop over 300 points cost ~0.5 ms a frame.
-        reference_indices=result.reference_indices.tolist(),
-        pixels=list(map(tuple, result.pixels.tolist())),
-        normalized=list(map(tuple, result.normalized.tolist())),
-        keypoints_detected=result.keypoints_detected, lost=result.lost)
 
 
 def warm_up(matcher: TrackingMatcher, model: ReferenceModel) -> MatchResult:

@@ -12,7 +12,7 @@ costs a few milliseconds:
    track does not return within `forward_backward_px` of where it started is
    dropped (the forward–backward check of Kalal et al., 2010: an occluded or
    ambiguous patch does not track both ways).  The backward pass costs as much
-   as the forward one and, on the shipped scenes, drops 3 tracks in 10 000: by
+   as the forward one and, on the shipped scenes, drops 2 tracks in 10 000: by
    default it runs with the descriptor check (step 2), and the verification
    (step 3) guards every frame between.
 2. **Check each track against its model point**, not against the previous
