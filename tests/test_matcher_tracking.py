@@ -345,3 +345,49 @@ def test_a_reanchoring_whose_points_are_all_lost_on_the_way_leaves_the_tracks_as
     result = tracker.match(images[2], CAMERA)
     assert not result.reanchored and result.mode is not MatchMode.FULL and len(result) >= 0.8 * before
     assert np.mean(errors_px(model, result, poses[2]) < 3.0) >= 0.95
+
+
+def _only(result: MatchResult, keep: np.ndarray) -> MatchResult:
+    """A full matching's result with only the matches `keep` says: what a detection that missed the rest finds."""
+    import dataclasses
+
+    return dataclasses.replace(result, reference_indices=result.reference_indices[keep], pixels=result.pixels[keep],
+                               normalized=result.normalized[keep], distances=result.distances[keep],
+                               keypoint_size=result.keypoint_size[keep], keypoint_angle=result.keypoint_angle[keep],
+                               keypoint_octave=result.keypoint_octave[keep])
+
+
+@pytest.mark.parametrize("max_missed", [0, 2])
+def test_points_a_reanchoring_misses_stay_tracked_for_max_missed_reanchors(model, trajectory, max_missed) -> None:  # noqa: ANN001
+    """Detection finds another subset of the model every frame; the points it misses once are still true
+    and still hold the pose: they stay beside the re-anchored ones, up to max_missed_reanchors times.
+    (Each frame's detection misses the object's right half here.)"""
+    from components.matcher.tracking import _ReanchorJob
+
+    poses, images = trajectory
+    tracker = TrackingMatcher(FeatureMatcher.for_model(model),
+                              TrackingSettings(reanchor_frames=0, max_missed_reanchors=max_missed, top_up_below=0.0))
+    tracker.match(images[0], CAMERA)
+    point_of = tracker.matcher._point_of  # noqa: SLF001 - one id per physical point
+    tracker.match(images[1], CAMERA)
+    tracks = tracker._tracks  # noqa: SLF001
+    right = tracks.pixels[:, 0] > np.median(tracks.pixels[:, 0])
+    missed_points = set(point_of[tracks.reference_indices[right]].tolist())  # the points detection misses
+    kept_counts = []
+    for k in range(2, 6):
+        full = FeatureMatcher.for_model(model).match(images[k - 1], CAMERA)
+        found = ~np.isin(point_of[full.reference_indices], list(missed_points))
+        # A re-anchoring of the previous frame, finished: merged into this frame's tracking.
+        tracker._job = _ReanchorJob(tracker._previous, _only(full, found))  # noqa: SLF001 - as from the thread
+        result = tracker.match(images[k], CAMERA)
+        assert result.reanchored and result.mode is not MatchMode.FULL
+        assert len(np.unique(point_of[result.reference_indices])) == len(result)  # one track per point
+        kept_counts.append(len(missed_points & set(point_of[result.reference_indices].tolist())))
+        # Against the independent truth: the kept tracks are where their points are.
+        assert np.mean(errors_px(model, result, poses[k]) < 3.0) >= 0.95
+    print(f"max_missed_reanchors {max_missed}: right-half points kept after each re-anchoring {kept_counts}")
+    if max_missed == 0:
+        assert kept_counts == [0, 0, 0, 0]  # re-anchoring replaces the tracks
+    else:
+        assert kept_counts[0] >= 0.8 * len(missed_points) and kept_counts[1] >= 0.8 * kept_counts[0]
+        assert kept_counts[2] == kept_counts[3] == 0  # missed three times in a row: gone

@@ -109,6 +109,9 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     reanchor_in_background: the re-anchoring full matching runs in a thread (False: at once,
         in the frame that starts it, its result merged at the next: the same steps, deterministic).
     max_tracks: at most this many points are followed (0: all), a well-spread subset (spread_subset).
+    max_missed_reanchors: a track a re-anchoring did not find stays for this many re-anchorings in a row
+        (0: re-anchoring replaces the tracks); missed_agreement_px: ... while the tracks it did find
+        are this close to where it found them, at the median (TrackingMatcher._with_missed).
     describe_every: the descriptor check (step 2) runs on every this-many-th tracked frame (1: every
         frame); between, the verification guards each frame.
     """
@@ -134,6 +137,8 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # 300: about what full matching finds at the goal here, so it bounds a richer scene's cost
     # without thinning this one's (a cap of 100-200 cost pose accuracy: 4.5 against 3.2 mm p50).
     max_tracks: Annotated[int, msgspec.Meta(ge=0, le=100000)] = 300
+    max_missed_reanchors: Annotated[int, msgspec.Meta(ge=0, le=100)] = 2
+    missed_agreement_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.5
     describe_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 3
 
 
@@ -149,13 +154,15 @@ class Tracks:
     octave: npt.NDArray[np.int32]
     anchor_distance: FloatArray
     distance: FloatArray
+    # Re-anchorings since a detection last put the track on its point (0: found by the last one).
+    missed: npt.NDArray[np.int32]
 
     def __len__(self) -> int:
         return int(self.reference_indices.shape[0])
 
     def subset(self, keep: npt.NDArray[Any]) -> Tracks:
         return Tracks(self.reference_indices[keep], self.pixels[keep], self.size[keep], self.angle[keep],
-                      self.octave[keep], self.anchor_distance[keep], self.distance[keep])
+                      self.octave[keep], self.anchor_distance[keep], self.distance[keep], self.missed[keep])
 
     def moved_to(self, pixels: FloatArray) -> Tracks:
         return dataclasses.replace(self, pixels=pixels)
@@ -168,13 +175,14 @@ class Tracks:
         distances = result.distances.astype(np.float64)
         return cls(result.reference_indices.astype(np.int64), result.pixels.astype(np.float64),
                    result.keypoint_size.astype(np.float32), result.keypoint_angle.astype(np.float32),
-                   result.keypoint_octave.astype(np.int32), distances, distances.copy())
+                   result.keypoint_octave.astype(np.int32), distances, distances.copy(),
+                   np.zeros(len(distances), np.int32))
 
     @classmethod
     def concatenate(cls, first: Tracks, second: Tracks) -> Tracks:
         return cls(*(np.concatenate((getattr(first, name), getattr(second, name)))
                      for name in ("reference_indices", "pixels", "size", "angle", "octave", "anchor_distance",
-                                  "distance")))
+                                  "distance", "missed")))
 
 
 def spread_subset(pixels: FloatArray, quality: FloatArray, count: int) -> npt.NDArray[np.intp]:
@@ -255,7 +263,7 @@ class TrackingMatcher:
         n = u.size
         grid = Tracks(np.zeros(n, np.int64), np.column_stack((u.ravel(), v.ravel())),
                       np.full(n, 31.0, np.float32), np.zeros(n, np.float32), np.zeros(n, np.int32), np.zeros(n),
-                      np.zeros(n))
+                      np.zeros(n), np.zeros(n, np.int32))
         self._check_descriptors(self._follow(grid, gray, gray), gray)
         self.reset()
         return result
@@ -413,10 +421,40 @@ class TrackingMatcher:
             # view moved on meanwhile): the tracks stay as they are, and the next re-anchoring tries again.
             # (Replaced by none, the next frame had nothing to follow: the matcher crashed, suite seed 9.)
             return False
-        self._tracks = anchored
+        self._tracks = self._with_missed(anchored, self._tracks)
         self._acquired = self._tracks
         self._full_count = self._target_count(len(full))
         return True
+
+    def _with_missed(self, anchored: Tracks, tracks: Tracks) -> Tracks:
+        """The re-anchoring's tracks, and beside them the tracks it did not find, while they may stay.
+
+        Detection finds a different subset of the model's points in every frame, and which points a pose
+        rests on decides how well it is determined: on start_right a re-anchoring on a frame that missed a
+        few far points raised the estimator's σθ from 0.07° to 0.36° (the pose 0.5° off for the 15 frames
+        until the next one), with every pixel within 2.3 px. So a tracked point detection missed stays,
+        for up to `max_missed_reanchors` re-anchorings in a row. Only while the tracks detection did find
+        agree with it (median distance within `missed_agreement_px`): tracks that drifted together (a
+        motion the verification cannot see) go, all of them, as before.
+        """
+        settings = self.settings
+        if settings.max_missed_reanchors == 0 or not len(tracks):
+            return anchored
+        point_of = self.matcher._point_of  # noqa: SLF001 - one id per physical model point
+        found, old = point_of[anchored.reference_indices], point_of[tracks.reference_indices]
+        order = np.argsort(found, kind="stable")
+        slot = np.minimum(np.searchsorted(found[order], old), len(order) - 1)
+        refound = found[order][slot] == old
+        if np.count_nonzero(refound) < _MIN_AGREEING_TRACKS:
+            return anchored
+        disagreement = np.linalg.norm(tracks.pixels[refound] - anchored.pixels[order[slot[refound]]], axis=1)
+        if np.median(disagreement) > settings.missed_agreement_px:
+            return anchored
+        missed = tracks.subset(~refound & (tracks.missed < settings.max_missed_reanchors))
+        if not len(missed):
+            return anchored
+        missed = dataclasses.replace(missed, missed=missed.missed + 1)
+        return Tracks.concatenate(anchored, self._capped(missed, self._room(len(anchored))))
 
     # --- the steps -----------------------------------------------------------------
 
@@ -565,10 +603,13 @@ class TrackingMatcher:
         distances, queries, trains = (np.array(column) for column in zip(*chosen.values()))
         arrays = keypoint_arrays([keypoints[q] for q in queries], self._top_up.settings, gray.shape)
         extra = Tracks(trains.astype(np.int64), arrays["pixels"], arrays["size"], arrays["angle"],
-                       arrays["octave"], distances.astype(np.float64), distances.astype(np.float64))
+                       arrays["octave"], distances.astype(np.float64), distances.astype(np.float64),
+                       np.zeros(len(distances), np.int32))
         return extra, len(keypoints)
 
 
+# Fewer tracks found again than this and their agreement with detection says nothing: the missed ones go.
+_MIN_AGREEING_TRACKS = 10
 _MOTION_MARGIN_PX = 32  # the largest motion between two frames the crop for optical flow allows
 
 
@@ -612,7 +653,7 @@ class _ReanchorJob:
 
 def _empty_tracks() -> Tracks:
     return Tracks(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, np.float32), np.zeros(0, np.float32),
-                  np.zeros(0, np.int32), np.zeros(0), np.zeros(0))
+                  np.zeros(0, np.int32), np.zeros(0), np.zeros(0), np.zeros(0, np.int32))
 
 
 def _replace(result: MatchResult, **changes: Any) -> MatchResult:
