@@ -132,11 +132,17 @@ def _run_replay_cores(args: argparse.Namespace) -> int:
 def _configure_same_frames(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("files", type=Path, nargs="+", metavar="FILE",
                         help="recordings with their configs attached (objservo sim's run.mcap)")
-    parser.add_argument("--json", action="store_true", help="print one JSON document instead of the table")
+    parser.add_argument("--json", action="store_true", help="print one JSON document instead of the tables")
 
 
 def _run_same_frames(args: argparse.Namespace) -> int:
-    from components.closed_loop.same_frames import compare_on_recording, format_markdown, no_worse
+    from components.closed_loop.same_frames import (
+        compare_on_recording,
+        compare_scenarios,
+        format_markdown,
+        format_scenarios_markdown,
+        no_worse,
+    )
 
     results = []
     for path in args.files:
@@ -146,7 +152,13 @@ def _run_same_frames(args: argparse.Namespace) -> int:
             raise SystemExit(f"objservo same-frames: {error}") from None
         comparison["no_worse"] = no_worse(comparison)
         results.append(comparison)
-    print(json.dumps({"same_frames": results}, indent=2) if args.json else format_markdown(results))
+    scenarios = compare_scenarios(results)
+    if args.json:
+        runs = [{key: value for key, value in r.items() if key != "paired_errors"} for r in results]
+        print(json.dumps({"same_frames": runs, "scenarios": scenarios}, indent=2))
+    else:
+        print(format_markdown(results) + "\n\nEvery recording of a scenario together (paired moving-block "
+              "bootstrap, blocks of 30 frames):\n\n" + format_scenarios_markdown(scenarios))
     return 0
 
 

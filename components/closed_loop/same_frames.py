@@ -10,15 +10,28 @@ scores them (scoring.RunScore): the pose the loop estimated from the matcher's c
 (tracked, topped up or matched in full, as the run went) and the pose of full matching. Only frames where
 both are valid are compared; the frames where one of them is not are counted.
 
-It is a pure function of the recording: no process, no Zenoh, no clock.
+One recording is one path, and its p99 is its worst few frames: two recordings of the same scenario with
+the same code gave differences of opposite signs. So the verdict pools the frames of every recording of a
+scenario and says how sure it is (`compare_scenarios`): the difference of the two poses' quantiles (loop −
+full) on the pooled frames, with a 95 % interval from a paired moving-block bootstrap (Künsch 1989: the
+frames of a run are resampled in blocks of a second, because a frame's error is correlated with its
+neighbours' - the view changes little between them - and the loop's and full matching's errors of a frame
+stay together). The loop is *worse* at a quantile when the whole interval is above zero, *better* when it
+is below, and the same within what the frames resolve otherwise.
+
+It is a pure function of the recordings: no process, no Zenoh, no clock.
 """
 
 from __future__ import annotations
 
 import math
 import tempfile
+from collections import defaultdict
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+import numpy.typing as npt
 
 from components.closed_loop.replay_cores import recorded_attachments, recorded_messages
 from components.closed_loop.scoring import RunScore
@@ -88,9 +101,13 @@ def compare_on_recording(path: Path) -> dict[str, Any]:
     loop_errors, full_errors = loop.estimate_error_summary(), full.estimate_error_summary()
     for summary in (loop_errors, full_errors):
         summary.pop("worst", None)
+    # Both scores took a pose on exactly the same frames, in the same order: row i is one frame.
+    loop_rows, full_rows = (np.array(score.estimate_errors).reshape(-1, 2) for score in (loop, full))
     return {"recording": str(path), "frames": frames, "compared": loop_errors["samples"],
             "only_loop_valid": only_loop, "only_full_valid": only_full, "neither_valid": neither,
-            "loop": loop_errors, "full": full_errors}
+            "loop": loop_errors, "full": full_errors,
+            "paired_errors": np.column_stack((loop_rows[:, 0] * 1e3, full_rows[:, 0] * 1e3,
+                                              np.degrees(loop_rows[:, 1]), np.degrees(full_rows[:, 1])))}
 
 
 def no_worse(comparison: dict[str, Any]) -> bool:
@@ -100,6 +117,72 @@ def no_worse(comparison: dict[str, Any]) -> bool:
         return False
     return all(loop[f"position_mm_{q}"] <= full[f"position_mm_{q}"] and loop[f"heading_deg_{q}"] <= full[f"heading_deg_{q}"]
                for q in ("p50", "p99"))
+
+
+BLOCK_FRAMES = 30  # a second at the shipped camera's rate: frames further apart than this see other views
+RESAMPLES = 2000
+QUANTILES = (50, 99)
+METRICS = (("position_mm", 0), ("heading_deg", 2))  # column of the loop's error; full matching's is the next
+
+
+def scenario_name(recording: str | Path) -> str:
+    """The scenario of a recording: `objservo sim S --out DIR` leaves DIR/run.mcap, and DIR is named after S
+    (r1/start_left/run.mcap, r2/start_left/run.mcap: two recordings of start_left)."""
+    return Path(recording).parent.name
+
+
+def quantile_differences(recordings: list[npt.NDArray[np.float64]], *, block: int = BLOCK_FRAMES,
+                         resamples: int = RESAMPLES, seed: int = 0) -> dict[str, dict[str, Any]]:
+    """Loop − full at each quantile of the pooled paired errors, with its 95 % moving-block bootstrap interval.
+
+    Each array is one recording's frames in order, columns (loop position mm, full position mm, loop heading
+    °, full heading °) as compare_on_recording's `paired_errors`. A resample draws, in every recording, blocks
+    of `block` consecutive frames at random starts until it has as many frames as the recording, the same
+    frames for both poses; the quantiles are taken over all recordings' resampled frames together.
+    """
+    recordings = [np.asarray(r, dtype=np.float64).reshape(-1, 4) for r in recordings if len(r)]
+    if not recordings:
+        raise ValueError("no compared frames")
+    rng = np.random.default_rng(seed)
+    indices = []
+    offset = 0
+    for errors in recordings:
+        n = len(errors)
+        width = min(block, n)
+        blocks = -(-n // width)
+        starts = rng.integers(0, n - width + 1, size=(resamples, blocks))
+        drawn = (starts[:, :, None] + np.arange(width)).reshape(resamples, -1)[:, :n]
+        indices.append(drawn + offset)
+        offset += n
+    pooled = np.concatenate(recordings)
+    drawn_frames = np.concatenate(indices, axis=1)  # (resamples, frames): rows of `pooled`
+    result: dict[str, dict[str, Any]] = {}
+    for metric, column in METRICS:
+        for q in QUANTILES:
+            loop, full = np.percentile(pooled[:, column], q), np.percentile(pooled[:, column + 1], q)
+            spread = (np.percentile(pooled[:, column][drawn_frames], q, axis=1)
+                      - np.percentile(pooled[:, column + 1][drawn_frames], q, axis=1))
+            low, high = np.percentile(spread, (2.5, 97.5))
+            result[f"{metric}_p{q}"] = {"loop": float(loop), "full": float(full), "difference": float(loop - full),
+                                        "low": float(low), "high": float(high),
+                                        "verdict": "worse" if low > 0 else "better" if high < 0 else "same"}
+    return result
+
+
+def compare_scenarios(comparisons: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per scenario, its recordings' frames pooled: quantile_differences, and whether the loop is no worse
+    (at no quantile of position or heading is the whole interval above zero)."""
+    grouped: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for comparison in comparisons:
+        grouped[scenario_name(comparison["recording"])].append(comparison)
+    verdicts = {}
+    for name, group in sorted(grouped.items()):
+        frames = sum(c["compared"] for c in group)
+        # No frame compared is no evidence: never "no worse".
+        differences = quantile_differences([c["paired_errors"] for c in group]) if frames else {}
+        verdicts[name] = {"recordings": len(group), "frames": frames, "quantiles": differences,
+                          "no_worse": bool(differences) and all(d["verdict"] != "worse" for d in differences.values())}
+    return verdicts
 
 
 def format_markdown(comparisons: list[dict[str, Any]]) -> str:
@@ -117,6 +200,25 @@ def format_markdown(comparisons: list[dict[str, Any]]) -> str:
                      f"{comparison['frames']} frames compared (valid only in the loop {comparison['only_loop_valid']}, "
                      f"only in full matching {comparison['only_full_valid']}); the loop no worse at p50 and p99 in "
                      f"position and heading: {'yes' if no_worse(comparison) else 'no'}")
+    return "\n".join(lines)
+
+
+def format_scenarios_markdown(verdicts: dict[str, dict[str, Any]]) -> str:
+    """Per scenario, every recording's frames pooled: the loop against full matching, difference and interval."""
+    lines = ["| scenario | recordings, frames | quantile | loop | full matching | loop − full [95 % interval] | loop is |",
+             "|---|---|---|---|---|---|---|"]
+    for name, verdict in verdicts.items():
+        for key, d in verdict["quantiles"].items():
+            metric, q = key.rsplit("_", 1)
+            unit, digits = ("mm", 2) if metric == "position_mm" else ("°", 3)
+            lines.append(f"| {name} | {verdict['recordings']}, {verdict['frames']} | {metric.split('_')[0]} {q} | "
+                         f"{d['loop']:.{digits}f} {unit} | {d['full']:.{digits}f} {unit} | "
+                         f"{d['difference']:+.{digits}f} [{d['low']:+.{digits}f}, {d['high']:+.{digits}f}] | "
+                         f"{d['verdict']} |")
+    lines.append("")
+    worse = [name for name, verdict in verdicts.items() if not verdict["no_worse"]]
+    lines.append("The loop no worse than full matching at p50 and p99, position and heading, on every scenario: "
+                 + ("yes" if not worse else "no (" + ", ".join(worse) + ")"))
     return "\n".join(lines)
 
 
