@@ -134,9 +134,11 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # RANSAC hypotheses on a tracked frame: tracks are mostly inliers, so 64 triples draw a
     # clean one with certainty (at 70 % inliers (1 − 0.7³)⁶⁴ < 1e-10); full matching keeps its own.
     ransac_iterations: Annotated[int, msgspec.Meta(ge=8, le=100000)] = 64
-    # 300: about what full matching finds at the goal here, so it bounds a richer scene's cost
-    # without thinning this one's (a cap of 100-200 cost pose accuracy: 4.5 against 3.2 mm p50).
-    max_tracks: Annotated[int, msgspec.Meta(ge=0, le=100000)] = 300
+    # 400: above what full matching finds at the goal here (~330), so it bounds a richer scene's cost
+    # without thinning this one's (a cap of 100-200 cost pose accuracy: 4.5 against 3.2 mm p50; at 300
+    # the parked pose rested on 295 tracks against full matching's 315 inliers, heading p50 0.022 against
+    # 0.014 deg on bed_pushed; at 400: 0.0136).
+    max_tracks: Annotated[int, msgspec.Meta(ge=0, le=100000)] = 400
     max_missed_reanchors: Annotated[int, msgspec.Meta(ge=0, le=100)] = 2
     missed_agreement_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.5
     describe_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 3
