@@ -113,6 +113,22 @@ def test_after_parking_a_bed_pushed_while_hidden_is_waited_for_found_and_parked_
     assert summary["sim_time_s"] > 75.0
 
 
+def test_after_parking_a_bed_hidden_past_the_wait_and_pushed_is_searched_for_found_and_parked_at(
+        tmp_path: Path) -> None:
+    # Hidden for 12 s (longer than the occluded wait) while pushed 0.5 m and 20°: the robot waits, then
+    # searches (backing off along the goal's axis), finds the bed when it is back and parks at its new goal.
+    summary = run_sim(tmp_path, "bed_pushed_searched")
+    modes = [entry["mode"] for entry in summary["modes"]]
+    assert "parked" in modes, summary["modes"]
+    after_park = modes[modes.index("parked"):]
+    assert "lost" in after_park and "searching" in after_park, summary["modes"]
+    searching = after_park.index("searching")
+    assert "parked" in after_park[searching:], summary["modes"]  # found and parked again
+    assert "failed" not in modes and summary["searches"] >= 1, summary["modes"]
+    assert_parked(summary)  # at the goal of the moved bed
+    assert summary["sim_time_s"] > 62.0  # after it came back
+
+
 def test_the_robot_stops_when_the_object_is_hidden_and_parks_after_it_returns(tmp_path: Path) -> None:
     summary = run_sim(tmp_path, "object_hidden")
     stops = summary["stop_after_loss_s"]
