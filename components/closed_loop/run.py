@@ -189,12 +189,19 @@ def teach(options: SimRunOptions, config_dir: Path, can: tuple[str, str] = ("soc
         back_dir = options.out / "teach_back"
         pose = back["back_pose"]
         _run([*objservo, "sim-world", options.scenario, "--snapshot-goal", str(back_dir), "--snapshot-pose",
-              str(pose["x"]), str(pose["y"]), str(pose["yaw_deg"])], "snapshot where the robot backed to")
+              *pose_arguments(pose["x"], pose["y"], pose["yaw_deg"])], "snapshot where the robot backed to")
         _run([*objservo, "teach", "--two-view", str(teach_dir / "color.png"), str(back_dir / "color.png"),
               "--baseline", repr(back["baseline_odometry_m"]), "--calibration", str(teach_dir / "calibration.yaml"),
               "--mask", str(teach_dir / "object_mask.png"), "--out", str(model)], "two-view teaching")
     shutil.copy(teach_dir / "calibration.yaml", config_dir / "calibration.yaml")
     return model
+
+
+def pose_arguments(*values: float) -> list[str]:
+    """Numbers for an option that takes several (`--snapshot-pose X Y YAW_DEG`), written so that argparse reads
+    each as a number: str() gives -1.7e-05 for a robot that ended 17 µm to the right, which argparse takes for an
+    option (its negative-number pattern has no exponent) and the snapshot failed ("expected 3 arguments")."""
+    return [f"{value:.12f}" for value in values]
 
 
 # The simulated robot's camera-to-wheel delay (frame, matcher, estimator, controller, CAN, motor lag) for the
