@@ -137,6 +137,7 @@ def _configure_same_frames(parser: argparse.ArgumentParser) -> None:
 
 def _run_same_frames(args: argparse.Namespace) -> int:
     from components.closed_loop.same_frames import (
+        BLOCK_FRAMES,
         compare_on_recording,
         compare_scenarios,
         format_markdown,
@@ -158,7 +159,7 @@ def _run_same_frames(args: argparse.Namespace) -> int:
         print(json.dumps({"same_frames": runs, "scenarios": scenarios}, indent=2))
     else:
         print(format_markdown(results) + "\n\nEvery recording of a scenario together (paired moving-block "
-              "bootstrap, blocks of 30 frames):\n\n" + format_scenarios_markdown(scenarios))
+              f"bootstrap, blocks of {BLOCK_FRAMES} frames):\n\n" + format_scenarios_markdown(scenarios))
     return 0
 
 

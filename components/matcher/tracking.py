@@ -136,8 +136,8 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     ransac_iterations: Annotated[int, msgspec.Meta(ge=8, le=100000)] = 64
     # 400: above what full matching finds at the goal here (~330), so it bounds a richer scene's cost
     # without thinning this one's (a cap of 100-200 cost pose accuracy: 4.5 against 3.2 mm p50; at 300
-    # the parked pose rested on 295 tracks against full matching's 315 inliers, heading p50 0.022 against
-    # 0.014 deg on bed_pushed; at 400: 0.0136).
+    # the parked pose rested on fewer points than full matching's: bed_pushed heading p50 in the loop
+    # 0.020 against 0.015 deg on the same frames, components/matcher/README.md).
     max_tracks: Annotated[int, msgspec.Meta(ge=0, le=100000)] = 400
     max_missed_reanchors: Annotated[int, msgspec.Meta(ge=0, le=100)] = 2
     missed_agreement_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.5
@@ -433,8 +433,8 @@ class TrackingMatcher:
 
         Detection finds a different subset of the model's points in every frame, and which points a pose
         rests on decides how well it is determined: on start_right a re-anchoring on a frame that missed a
-        few far points raised the estimator's σθ from 0.07° to 0.36° (the pose 0.5° off for the 15 frames
-        until the next one), with every pixel within 2.3 px. So a tracked point detection missed stays,
+        few far points raised the estimator's σθ from 0.07° to 0.36° (the pose 0.5° off for the 27 frames
+        to the next good re-anchoring), with every pixel within 2.3 px of its truth. So a tracked point detection missed stays,
         for up to `max_missed_reanchors` re-anchorings in a row. Only while the tracks detection did find
         agree with it (median distance within `missed_agreement_px`): tracks that drifted together (a
         motion the verification cannot see) go, all of them, as before.
