@@ -14,6 +14,7 @@ a subscriber callback is counted (`callback_errors:<topic>`) and logged.
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import signal
@@ -276,6 +277,11 @@ class Node:
         subscriptions, so a launcher that waits for it starts the world on a warm system.
         """
         if self._ready_token is None:
+            # What start-up made (modules, models, OpenCV's and Zenoh's objects) lives as long as the
+            # process: frozen, the cyclic collector no longer walks it. Unfrozen, a full collection
+            # here costs ~7 ms (a tracked frame's whole budget) and the collector took ~10 % of the
+            # matcher's main thread in `objservo bench pipeline` (py-spy).
+            gc.freeze()
             self._ready_token = self.session.liveliness().declare_token(self.keys.ready(self.component))
             self.log.info("ready: %s", detail)
         self.set_health(ComponentHealth.OK, detail)

@@ -101,9 +101,13 @@ def test_the_matcher_split_is_the_counters_difference_over_the_window() -> None:
 @pytest.mark.timeout(300)
 def test_bench_pipeline_runs_the_system_and_reports_every_stage(tmp_path: Path) -> None:
     objservo = shutil.which("objservo", path=str(Path(sys.executable).parent)) or "objservo"
-    result = subprocess.run([objservo, "bench", "pipeline", "--json", "--seconds", "6", "--warmup", "1",
-                             "--out", str(tmp_path)], capture_output=True, text=True, timeout=240)
+    # No --out: the run's teaching, configs and logs go to a scratch directory, removed at the end.
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    result = subprocess.run([objservo, "bench", "pipeline", "--json", "--seconds", "6", "--warmup", "1"],
+                            capture_output=True, text=True, timeout=240, env={**os.environ, "TMPDIR": str(scratch)})
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert not any(scratch.iterdir()), sorted(path.name for path in scratch.iterdir())
     report = json.loads(result.stdout.strip().splitlines()[-1])
     assert report["bench"] == "pipeline" and report["resolution"] == "640x480"
     rows = {row["stage"]: row for row in report["latency"]}

@@ -316,7 +316,11 @@ def run_bench(options: BenchOptions, argv: list[str]) -> int:
         # Its notice goes to stderr: stdout is for the figures (one JSON object with --json).
         with contextlib.redirect_stdout(sys.stderr):
             return reexec_in_namespace(argv)
-    out = options.out if options.out is not None else Path(tempfile.mkdtemp(prefix="objservo-bench-pipeline-"))
+    if options.out is None:
+        # Its teaching, configs and logs are scratch unless asked for (--out): each run left 0.3 MB in /tmp.
+        with tempfile.TemporaryDirectory(prefix="objservo-bench-pipeline-") as scratch:
+            return run_bench(dataclasses.replace(options, out=Path(scratch)), argv)
+    out = options.out
     scenario_name = options.scenario
     if options.frame_rate_hz is not None:
         scenario_name = str(scenario_at_frame_rate(options.scenario, options.frame_rate_hz, out / "scenario"))
