@@ -228,3 +228,23 @@ def test_a_robot_that_stayed_parked_through_the_last_hiding_is_timed_from_the_la
                                                 camera=Pose2DMsg(x=x, y=0.0, yaw=0.0)))
     assert score.time_to_park_s() < score.last_event_s()
     assert score.park_time_ratio_after_event() == pytest.approx(score.park_time_ratio())
+
+
+def test_docked_is_parked_by_the_law_and_at_rest_throughout_whatever_the_tolerance_says() -> None:
+    score = RunScore()
+    plan = {0: "approaching", 40: "parked", 70: "approaching", 75: "parked"}
+    for i in range(150):  # drives 1 cm a frame to frame 40, 5 cm short; nudged again at frames 70-80
+        x = 0.05 + max(0, 40 - i) * 0.01 + (0.002 * min(max(i - 70, 0), 10) if i >= 70 else 0.0)
+        score.add_truth(truth(i, x, x))
+        if i in plan:
+            score.add_controller_state(_state(plan[i]))
+        if i == 60:
+            docked_at_60 = score.docked_for_s()
+        if i == 77:
+            assert score.docked_for_s() == 0.0  # parked again, still moving
+    assert docked_at_60 == pytest.approx(20 * FRAME_NS * 1e-9, abs=1.5 * FRAME_NS * 1e-9)
+    # Parked since frame 75, at rest since frame 80: docked from the later of the two.
+    assert score.docked_for_s() == pytest.approx(69 * FRAME_NS * 1e-9, abs=1.5 * FRAME_NS * 1e-9)
+    assert score.time_to_park_s() is None  # 5 cm off: docked, not parked within the tolerance
+    score.add_controller_state(_state("approaching"))
+    assert score.docked_for_s() == 0.0

@@ -2,7 +2,10 @@
 
 It ends the run (the launcher's --until process): when the robot has been parked
 within tolerance for `hold_s` of simulation time after `not_before_s` (the
-scenario's last event), when the controller has been FAILED that long after it, when simulation
+scenario's last event), when the controller has been FAILED that long after it, when it has said
+PARKED with the robot at rest for `docked_hold_s` after it (a law that stops outside the tolerance
+by design, or one stuck outside it, would not move again: the rest of the scenario is wall time
+spent on nothing; RunScore.docked_for_s), when simulation
 time reaches `duration_s`, or when no ground truth arrived for `silence_s` of wall time (the
 simulator is gone; before the first frame, `startup_s` more: the world's clock waits for every
 component to be ready). Its exit
@@ -37,6 +40,10 @@ class ScorerOptions:
     duration_s: float
     not_before_s: float = 0.0
     hold_s: float = 3.0
+    # Longer than any wait of our own laws standing in PARKED before they act again (timed.py: an error
+    # outside the band for restart_dwell_s, 0.4 s; an object still moving, at most max_moving_hold_s, 8 s):
+    # a run this ends would have ended the same.
+    docked_hold_s: float = 15.0
     silence_s: float = 20.0
     startup_s: float = 300.0
     tolerance: Tolerance = Tolerance()
@@ -76,6 +83,7 @@ def run_scorer(options: ScorerOptions, settings: ZenohSettings) -> int:
                 now_s = score.sim_time_s
                 parked_for = score.parked_for_s()
                 failed_for = score.failed_for_s()
+                docked_for = score.docked_for_s()
                 silent = time.monotonic() - last_truth
                 allowed_silence = options.silence_s + (0.0 if seen_truth else options.startup_s)
             if now_s >= options.duration_s:
@@ -86,6 +94,9 @@ def run_scorer(options: ScorerOptions, settings: ZenohSettings) -> int:
                 break
             if now_s >= options.not_before_s and failed_for >= options.hold_s:
                 reason = f"controller failed for {failed_for:.1f} s"
+                break
+            if now_s >= options.not_before_s and docked_for >= options.docked_hold_s:
+                reason = f"parked by its law, at rest for {docked_for:.1f} s (outside the tolerance)"
                 break
             if silent > allowed_silence:
                 reason = f"no ground truth for {silent:.0f} s"

@@ -213,6 +213,17 @@ class RunScore:
             return 0.0
         return self.sim_time_s - self.mode_log[-1][0]
 
+    def docked_for_s(self) -> float:
+        """How long the controller has said PARKED with the robot at rest throughout, up to now (0 when
+        either is not so now): a law that stops short of the tolerance by design (Park–Kuipers, at 5 cm)
+        is done then, though never parked within it."""
+        if not self.mode_log or self.mode_log[-1][1] != ControllerMode.PARKED.value:
+            return 0.0
+        rest_at = self.time_to_rest_s()
+        if rest_at is None:
+            return 0.0
+        return max(0.0, self.sim_time_s - max(rest_at, self.mode_log[-1][0]))
+
     def failure_reason(self) -> str | None:
         if self.time_to_park_s() is not None:
             return None
