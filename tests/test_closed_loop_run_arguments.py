@@ -31,3 +31,42 @@ def test_written_with_str_the_same_pose_is_refused() -> None:
     with pytest.raises((argparse.ArgumentError, SystemExit)):
         sim_world_parser().parse_args(["start_left", "--snapshot-goal", "out", "--snapshot-pose",
                                        "2.11", str(-1.7364792605707973e-05), "-0.15"])
+
+
+def _recorder_exclusions(options) -> tuple[str, ...]:  # noqa: ANN001 - SimRunOptions
+    """What the recorder `objservo sim` starts would leave out, read by the recorder's own parser."""
+    from components.closed_loop.run import SIM_LAUNCH, with_recorder
+    from components.launcher.spec import load_launch
+    from components.recorder.commands import _options, _recorder_arguments
+
+    variables = {"out": "/tmp/run", "scenario": "start_far", "robot": options.robot_id, "speed": "1.0",
+                 "can_interface": "udp_multicast", "can_channel": "239.0.0.1", "duration": "60",
+                 "not_before": "0", "transport": "udp_multicast:netns-lo", "drive": "odrive"}
+    (recorder,) = [p for p in with_recorder(load_launch(SIM_LAUNCH, variables), options).processes
+                   if p.name == "recorder"]
+    command = list(recorder.command)
+    assert command[:3] == ["objservo", "run", "recorder"]
+    parser = argparse.ArgumentParser(exit_on_error=False)
+    _recorder_arguments(parser, recording=True)
+    return _options(parser.parse_args(command[3:]), recording=True).exclude
+
+
+@pytest.mark.parametrize("record_images", [True, False])
+def test_a_run_recorded_without_images_leaves_out_the_camera_frames_and_nothing_else(record_images: bool,
+                                                                                   tmp_path) -> None:  # noqa: ANN001
+    import zenoh
+
+    from components.closed_loop.run import SimRunOptions
+
+    options = SimRunOptions(scenario="start_far", out=tmp_path, robot_id="bot7", record_images=record_images)
+    patterns = [zenoh.KeyExpr(expression) for expression in _recorder_exclusions(options)]
+
+    def excluded(key: str) -> bool:
+        return any(pattern.includes(zenoh.KeyExpr(key)) for pattern in patterns)
+
+    assert excluded("objservo/bot7/sim/camera_frame")  # the simulator's copy: never recorded
+    assert excluded("objservo/bot7/camera/image") is not record_images
+    for kept in ("objservo/bot7/camera/calibration", "objservo/bot7/estimator/pose", "objservo/bot7/controller/state",
+                 "objservo/bot7/sim/ground_truth", "objservo/bot7/matcher/correspondences",
+                 "objservo/bot7/motor_driver/odometry"):
+        assert not excluded(kept), kept

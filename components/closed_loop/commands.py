@@ -33,6 +33,8 @@ def _configure_sim(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prepare-only", action="store_true",
                         help="teach and write the configs, print the launch command, do not run")
     parser.add_argument("--no-record", action="store_true", help="no DIR/run.mcap (and so no DIR/report.html)")
+    parser.add_argument("--no-images", action="store_true",
+                        help="record every topic but the camera's images (a few MB instead of hundreds)")
     parser.add_argument("--live", type=int, default=None, metavar="PORT",
                         help="serve the run to Foxglove live (WebSocket on 127.0.0.1:PORT, inside the run's "
                              "network namespace when it has one)")
@@ -46,7 +48,7 @@ def _run_sim(args: argparse.Namespace) -> int:
     options = SimRunOptions(scenario=args.scenario, out=args.out, robot_id=args.robot, speed=args.speed,
                             transport=args.transport, teach=args.teach, two_view_baseline_m=args.baseline,
                             prepare_only=args.prepare_only, record=not args.no_record, live_port=args.live,
-                            drive=args.drive, law=args.law)
+                            drive=args.drive, law=args.law, record_images=not args.no_images)
     try:
         return run_simulation(options, [sys.argv[0], *sys.argv[1:]])
     except SimRunError as error:
@@ -199,6 +201,9 @@ def _configure_suite(parser: argparse.ArgumentParser) -> None:
                         help="DIR/scenarios, DIR/<law>/seed_<n>/, DIR/summary.json, DIR/table.md")
     parser.add_argument("--report-only", action="store_true",
                         help="run nothing: rebuild the table and DIR/summary.json from the runs already in DIR")
+    parser.add_argument("--record", action="store_true",
+                        help="record each run without its images (DIR/<law>/seed_<n>/run.mcap, a few MB): a rare "
+                             "event can then be read in Foxglove or replayed through the cores (replay-cores)")
 
 
 def _run_suite(args: argparse.Namespace) -> int:
@@ -208,7 +213,7 @@ def _run_suite(args: argparse.Namespace) -> int:
         raise SystemExit("--seeds and --jobs must be at least 1, --first-seed not negative")
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     return run_suite(SuiteOptions(seeds=seeds, out=args.out, laws=args.law or ["timed"], jobs=args.jobs,
-                                  report_only=args.report_only))
+                                  report_only=args.report_only, record=args.record))
 
 
 def _configure_faults(parser: argparse.ArgumentParser) -> None:

@@ -30,6 +30,7 @@ from pathlib import Path
 
 from components.launcher.spec import LaunchSpec, load_launch
 from components.launcher.supervisor import Supervisor
+from interfaces.keys import CAMERA_IMAGE, SIM_CAMERA_FRAME
 
 REPO_DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 SIM_LAUNCH = REPO_DEPLOY / "launch" / "sim.toml"
@@ -79,6 +80,9 @@ class SimRunOptions:
     hold_s: float = 3.0
     prepare_only: bool = False
     record: bool = True  # the recorder process: DIR/run.mcap, then DIR/report.html
+    # False: every topic but the camera's images (a few MB a run instead of hundreds; what a suite keeps
+    # to replay a rare event through the cores: poses, the controller's states, odometry, truth).
+    record_images: bool = True
     live_port: int | None = None  # the recorder also serves a Foxglove live view on 127.0.0.1:PORT
     drive: str = "odrive"  # odrive | cia402: the wheel drives the simulator plays and the driver speaks
     law: str = "timed"  # the controller's law (components/controller/config.py Law)
@@ -311,11 +315,18 @@ def record_startup(summary_path: Path, supervisor: Supervisor) -> None:
 
 
 def with_recorder(spec: LaunchSpec, options: SimRunOptions) -> LaunchSpec:
-    """The launch as sim.toml has it, without the recorder (--no-record) or with its live view."""
+    """The launch as sim.toml has it, without the recorder (--no-record), or with its live view, or
+    recording no images (record_images False)."""
     if not options.record:
         return replace(spec, processes=tuple(p for p in spec.processes if p.name != "recorder"))
-    if options.live_port is None:
+    extra: tuple[str, ...] = ()
+    if options.live_port is not None:
+        extra += ("--live", str(options.live_port))
+    if not options.record_images:
+        # The recorder's own default exclusion (the simulator's copy of each frame) and the camera's frames.
+        extra += tuple(arg for topic in (SIM_CAMERA_FRAME, CAMERA_IMAGE) for arg in ("--exclude", topic.key(options.robot_id)))
+    if not extra:
         return spec
-    processes = tuple(replace(p, command=(*p.command, "--live", str(options.live_port))) if p.name == "recorder"
-                      else p for p in spec.processes)
+    processes = tuple(replace(p, command=(*p.command, *extra)) if p.name == "recorder" else p
+                      for p in spec.processes)
     return replace(spec, processes=processes)

@@ -37,6 +37,7 @@ class SuiteOptions:
     laws: list[str]
     jobs: int = 1
     report_only: bool = False  # only re-read DIR/<law>/seed_<n>/summary.json and write the table
+    record: bool = False  # each run recorded without its images (objservo sim --no-images)
     position_m: float = 0.01
     heading_deg: float = 0.5
 
@@ -66,13 +67,14 @@ def _stop_running() -> None:
             pass
 
 
-def run_one(scenario: Path, out: Path, law: str, wall_limit_s: float) -> dict[str, Any]:
+def run_one(scenario: Path, out: Path, law: str, wall_limit_s: float, *, record: bool = False) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
+    recording = ["--no-images"] if record else ["--no-record"]
     started = time.monotonic()
     # Its own session: on a timeout the whole run (the re-executed `objservo sim` in its namespace, and
     # the launcher it runs) is stopped, not only the first process.
     with open(out / "sim.log", "w") as log:
-        process = subprocess.Popen([*objservo_command(), "sim", str(scenario), "--out", str(out), "--law", law, "--no-record"],
+        process = subprocess.Popen([*objservo_command(), "sim", str(scenario), "--out", str(out), "--law", law, *recording],
                                    stdout=log, stderr=subprocess.STDOUT, text=True, start_new_session=True)
         _RUNNING.add(process)
         try:
@@ -258,7 +260,7 @@ def run_suite(options: SuiteOptions) -> int:
             summary_file = folder / "summary.json"
             summary = json.loads(summary_file.read_text()) if summary_file.exists() else {"_returncode": "not run"}
         else:
-            summary = run_one(scenarios[seed], folder, law, limits[seed])
+            summary = run_one(scenarios[seed], folder, law, limits[seed], record=options.record)
         record = run_record(seed, summary, options)
         print(f"sim-suite: {law} seed {seed}: {'parked' if record['success'] else 'NOT parked'} "
               f"({_fmt(record['final_position_mm'], 2)} mm, {_fmt(record['final_heading_deg'], 2)}°"
