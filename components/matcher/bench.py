@@ -18,7 +18,9 @@ object track plays, from a second before its first event (the push, the hidden
 spell) so that the event falls inside the sequence.  Per scenario and path: each correspondence's pixel
 error against the true projection of its model point (p50, p99), frames lost
 while the object was visible, matches per frame, CPU time per frame and the
-tracked / topped-up / full split.
+tracked / topped-up / full split.  `--paced` matches one frame per camera period with the process idle
+between, as in the running system, instead of back to back: on this project's 2-core virtual machine a
+tracked frame then costs about twice the CPU (a core that idled runs the next frame on cold caches).
 """
 
 from __future__ import annotations
@@ -157,7 +159,7 @@ def _run_case(case: Case, scene: Scene, frames: int) -> dict[str, Any]:
             "within_3px": good / total if total else 0.0}
 
 
-def _replay_scenario(name: str, frames: int) -> dict[str, Any]:
+def _replay_scenario(name: str, frames: int, paced: bool = False) -> dict[str, Any]:
     """Tracking and full matching on the same rendered sequence of one scenario (module doc)."""
     import dataclasses
 
@@ -205,7 +207,7 @@ def _replay_scenario(name: str, frames: int) -> dict[str, Any]:
         sequence.append((frame.image, truth, frame.truth.object_visible))
     span_s = frames / rate
     rows: dict[str, Any] = {"scenario": name, "frames": frames, "from_s": t0, "span_s": span_s,
-                            "model_features": len(model)}
+                            "model_features": len(model), "paced": paced}
     # Re-anchoring at once rather than in a thread: the same steps, the same result on every run.
     tracking = msgspec.structs.replace(MatcherConfig().tracking, reanchor_in_background=False)
     for path, settings in (("full", TrackingSettings(enabled=False)), ("tracking", tracking)):
@@ -213,7 +215,11 @@ def _replay_scenario(name: str, frames: int) -> dict[str, Any]:
         errors, cpu, counts = [], [], []
         modes = {"tracked": 0, "topped_up": 0, "full": 0}
         lost_visible = 0
+        slot = time.monotonic()
         for image, truth, visible in sequence:
+            if paced:  # the next camera period, idle until then
+                slot += 1.0 / rate
+                time.sleep(max(0.0, slot - time.monotonic()))
             started = time.process_time()
             result = matcher.match(image, camera)
             cpu.append(time.process_time() - started)
@@ -241,7 +247,8 @@ def _print_replay(replay: list[dict[str, Any]]) -> None:
     import cv2
 
     print("\ntracking vs full matching on the same frames (scene sim; pixel error against the true projection; "
-          f"CPU ms a frame, process time, OpenCV on {cv2.getNumThreads()} thread(s))")
+          f"CPU ms a frame, process time, OpenCV on {cv2.getNumThreads()} thread(s); "
+          + ("one frame per camera period)" if replay and replay[0].get("paced") else "frames back to back)"))
     print(f"{'scenario':14} {'path':9} {'err p50':>8} {'err p99':>8} {'≤3px':>6} {'lost':>5} {'matches':>8} "
           f"{'cpu p50':>8} {'mean':>6} {'p99':>6}  tracked/topped-up/full")
     for row in replay:
@@ -265,7 +272,8 @@ def run_bench(args: argparse.Namespace) -> int:
         cv2.setNumThreads(threads)
     sequence_frames = getattr(args, "sequence_frames", 0)
     only_tracking = getattr(args, "only_tracking", False)
-    replay = [_replay_scenario(name, sequence_frames) for name in SHIPPED_SCENARIOS] \
+    paced = getattr(args, "paced", False)
+    replay = [_replay_scenario(name, sequence_frames, paced) for name in SHIPPED_SCENARIOS] \
         if args.scene == "sim" and sequence_frames > 0 else []
     if only_tracking:
         if args.json:

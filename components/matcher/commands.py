@@ -42,6 +42,9 @@ def _configure_bench(parser: argparse.ArgumentParser) -> None:
                              "(0: skip it)")
     parser.add_argument("--only-tracking", action="store_true",
                         help="with --scene sim: only the tracking-vs-full replay, not the configurations")
+    parser.add_argument("--paced", action="store_true",
+                        help="with --scene sim: in the replay, one frame per camera period, idle between, as "
+                             "in the running system (default: back to back, the CPU never idle)")
     parser.add_argument("--scene", choices=("synthetic", "sim"), default="synthetic",
                         help="synthetic textured box, or the simulator's renderer when available")
 
