@@ -34,7 +34,7 @@ def _configure_sim(parser: argparse.ArgumentParser) -> None:
                         help="teach and write the configs, print the launch command, do not run")
     parser.add_argument("--no-record", action="store_true", help="no DIR/run.mcap (and so no DIR/report.html)")
     parser.add_argument("--no-images", action="store_true",
-                        help="record every topic but the camera's images (a few MB instead of hundreds)")
+                        help="record every topic but the camera's images (tens of MB a minute instead of hundreds)")
     parser.add_argument("--live", type=int, default=None, metavar="PORT",
                         help="serve the run to Foxglove live (WebSocket on 127.0.0.1:PORT, inside the run's "
                              "network namespace when it has one)")
@@ -202,7 +202,7 @@ def _configure_suite(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--report-only", action="store_true",
                         help="run nothing: rebuild the table and DIR/summary.json from the runs already in DIR")
     parser.add_argument("--record", action="store_true",
-                        help="record each run without its images (DIR/<law>/seed_<n>/run.mcap, a few MB): a rare "
+                        help="record each run without its images (DIR/<law>/seed_<n>/run.mcap, tens of MB): a rare "
                              "event can then be read in Foxglove or replayed through the cores (replay-cores)")
 
 

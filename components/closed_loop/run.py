@@ -80,7 +80,7 @@ class SimRunOptions:
     hold_s: float = 3.0
     prepare_only: bool = False
     record: bool = True  # the recorder process: DIR/run.mcap, then DIR/report.html
-    # False: every topic but the camera's images (a few MB a run instead of hundreds; what a suite keeps
+    # False: every topic but the camera's images (39 MB for a one-minute run against 125-680 MB; what a suite keeps
     # to replay a rare event through the cores: poses, the controller's states, odometry, truth).
     record_images: bool = True
     live_port: int | None = None  # the recorder also serves a Foxglove live view on 127.0.0.1:PORT
