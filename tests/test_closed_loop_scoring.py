@@ -248,3 +248,15 @@ def test_docked_is_parked_by_the_law_and_at_rest_throughout_whatever_the_toleran
     assert score.time_to_park_s() is None  # 5 cm off: docked, not parked within the tolerance
     score.add_controller_state(_state("approaching"))
     assert score.docked_for_s() == 0.0
+
+
+def test_at_rest_counts_from_the_later_of_the_robots_last_motion_and_the_given_time() -> None:
+    score = RunScore()
+    for i in range(100):  # moves 1 cm a frame until frame 30, then stands
+        score.add_truth(truth(i, 0.01 * min(i, 30), 0.5))
+    frame_s = FRAME_NS * 1e-9
+    # Frame i is at i frames from the first: at rest from frame 30, now frame 99.
+    assert score.at_rest_for_s() == pytest.approx(69 * frame_s, abs=1.5 * frame_s)
+    assert score.at_rest_for_s(since_s=80 * frame_s) == pytest.approx(19 * frame_s, abs=0.5 * frame_s)
+    score.add_truth(truth(100, 0.5, 0.5))  # moves again
+    assert score.at_rest_for_s() == 0.0

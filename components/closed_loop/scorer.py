@@ -5,7 +5,9 @@ within tolerance for `hold_s` of simulation time after `not_before_s` (the
 scenario's last event), when the controller has been FAILED that long after it, when it has said
 PARKED with the robot at rest for `docked_hold_s` after it (a law that stops outside the tolerance
 by design, or one stuck outside it, would not move again: the rest of the scenario is wall time
-spent on nothing; RunScore.docked_for_s), when simulation
+spent on nothing; RunScore.docked_for_s), when the robot has stood still for `stuck_hold_s` after it
+in any mode (a law that lost the object for good and does not search: the world no longer changes, nor
+does the outcome), when simulation
 time reaches `duration_s`, or when no ground truth arrived for `silence_s` of wall time (the
 simulator is gone; before the first frame, `startup_s` more: the world's clock waits for every
 component to be ready). Its exit
@@ -44,6 +46,9 @@ class ScorerOptions:
     # outside the band for restart_dwell_s, 0.4 s; an object still moving, at most max_moving_hold_s, 8 s):
     # a run this ends would have ended the same.
     docked_hold_s: float = 15.0
+    # Longer than anything our own control loop waits at rest: lost in plain view it searches after 6 s,
+    # a bed still moving is waited for 8 s at most (a run this ends would have ended the same).
+    stuck_hold_s: float = 30.0
     silence_s: float = 20.0
     startup_s: float = 300.0
     tolerance: Tolerance = Tolerance()
@@ -84,6 +89,7 @@ def run_scorer(options: ScorerOptions, settings: ZenohSettings) -> int:
                 parked_for = score.parked_for_s()
                 failed_for = score.failed_for_s()
                 docked_for = score.docked_for_s()
+                stuck_for = score.at_rest_for_s(since_s=options.not_before_s)
                 silent = time.monotonic() - last_truth
                 allowed_silence = options.silence_s + (0.0 if seen_truth else options.startup_s)
             if now_s >= options.duration_s:
@@ -97,6 +103,9 @@ def run_scorer(options: ScorerOptions, settings: ZenohSettings) -> int:
                 break
             if now_s >= options.not_before_s and docked_for >= options.docked_hold_s:
                 reason = f"parked by its law, at rest for {docked_for:.1f} s (outside the tolerance)"
+                break
+            if now_s >= options.not_before_s and stuck_for >= options.stuck_hold_s:
+                reason = f"at rest for {stuck_for:.1f} s after the last event, not parked (mode {score.mode_log[-1][1] if score.mode_log else 'none'})"
                 break
             if silent > allowed_silence:
                 reason = f"no ground truth for {silent:.0f} s"

@@ -213,6 +213,12 @@ class RunScore:
             return 0.0
         return self.sim_time_s - self.mode_log[-1][0]
 
+    def at_rest_for_s(self, since_s: float = 0.0) -> float:
+        """How long the robot has been at rest, up to now, counted from `since_s` at the earliest (0 when it
+        moves now)."""
+        rest_at = self.time_to_rest_s()
+        return 0.0 if rest_at is None else max(0.0, self.sim_time_s - max(rest_at, since_s))
+
     def docked_for_s(self) -> float:
         """How long the controller has said PARKED with the robot at rest throughout, up to now (0 when
         either is not so now): a law that stops short of the tolerance by design (Park–Kuipers, at 5 cm)
