@@ -260,3 +260,28 @@ def test_at_rest_counts_from_the_later_of_the_robots_last_motion_and_the_given_t
     assert score.at_rest_for_s(since_s=80 * frame_s) == pytest.approx(19 * frame_s, abs=0.5 * frame_s)
     score.add_truth(truth(100, 0.5, 0.5))  # moves again
     assert score.at_rest_for_s() == 0.0
+
+
+def test_a_run_ends_when_a_law_rests_parked_outside_the_tolerance_or_any_law_rests_long_enough() -> None:
+    from pathlib import Path
+
+    from components.closed_loop.scorer import ScorerOptions, run_ending
+
+    frame_s = FRAME_NS * 1e-9
+    options = ScorerOptions(out=Path("unused"), robot_id="r", duration_s=1000.0, not_before_s=20 * frame_s,
+                            hold_s=10 * frame_s, docked_hold_s=30 * frame_s, stuck_hold_s=60 * frame_s)
+    docked, stuck, converged = RunScore(), RunScore(), RunScore()
+    endings: dict[str, list[tuple[int, str | None]]] = {"docked": [], "stuck": [], "converged": []}
+    for i in range(120):  # every robot stands from frame 0; 5 cm off (docked, stuck) or 2 mm (converged)
+        for name, score, error, mode in (("docked", docked, 0.05, "parked"), ("stuck", stuck, 0.05, "lost"),
+                                         ("converged", converged, 0.002, "parked")):
+            score.add_truth(truth(i, 1.0, error))
+            if i == 0:
+                score.add_controller_state(_state(mode))
+            endings[name].append((i, run_ending(score, options)))
+    first = {name: next((i, why) for i, why in found if why is not None) for name, found in endings.items()}
+    # Within the tolerance since frame 0, longer than hold_s once the last event (frame 20) is past: at once.
+    assert first["converged"][0] == 20 and first["converged"][1].startswith("parked for")
+    # At rest (and PARKED) since frame 0, counted from the last event (frame 20): hold 30 and 60 frames later.
+    assert first["docked"][0] == 50 and "parked by its law" in first["docked"][1]
+    assert first["stuck"][0] == 80 and "not parked (mode lost)" in first["stuck"][1]

@@ -56,6 +56,22 @@ class ScorerOptions:
     title: str = "objservo simulated run"
 
 
+def run_ending(score: RunScore, options: ScorerOptions) -> str | None:
+    """Why the run is over by simulation time (the module doc), or None; the simulator's silence aside."""
+    now_s = score.sim_time_s
+    if now_s >= options.duration_s:
+        return "duration reached"
+    if now_s < options.not_before_s:
+        return None
+    mode = score.mode_log[-1][1] if score.mode_log else "none"
+    held = ((score.parked_for_s(), options.hold_s, "parked for {:.1f} s"),
+            (score.failed_for_s(), options.hold_s, "controller failed for {:.1f} s"),
+            (score.docked_for_s(since_s=options.not_before_s), options.docked_hold_s, "parked by its law, at rest for {:.1f} s (outside the tolerance)"),
+            (score.at_rest_for_s(since_s=options.not_before_s), options.stuck_hold_s,
+             "at rest for {:.1f} s after the last event, not parked (mode " + mode + ")"))
+    return next((text.format(seconds) for seconds, needed, text in held if seconds >= needed), None)
+
+
 def run_scorer(options: ScorerOptions, settings: ZenohSettings) -> int:
     score = RunScore(tolerance=options.tolerance)
     lock = threading.Lock()
@@ -85,27 +101,11 @@ def run_scorer(options: ScorerOptions, settings: ZenohSettings) -> int:
         node.mark_ready("watching ground truth, poses, commands and the controller's state")
         while not node.wait(0.2):
             with lock:
-                now_s = score.sim_time_s
-                parked_for = score.parked_for_s()
-                failed_for = score.failed_for_s()
-                docked_for = score.docked_for_s()
-                stuck_for = score.at_rest_for_s(since_s=options.not_before_s)
+                ending = run_ending(score, options)
                 silent = time.monotonic() - last_truth
                 allowed_silence = options.silence_s + (0.0 if seen_truth else options.startup_s)
-            if now_s >= options.duration_s:
-                reason = "duration reached"
-                break
-            if now_s >= options.not_before_s and parked_for >= options.hold_s:
-                reason = f"parked for {parked_for:.1f} s"
-                break
-            if now_s >= options.not_before_s and failed_for >= options.hold_s:
-                reason = f"controller failed for {failed_for:.1f} s"
-                break
-            if now_s >= options.not_before_s and docked_for >= options.docked_hold_s:
-                reason = f"parked by its law, at rest for {docked_for:.1f} s (outside the tolerance)"
-                break
-            if now_s >= options.not_before_s and stuck_for >= options.stuck_hold_s:
-                reason = f"at rest for {stuck_for:.1f} s after the last event, not parked (mode {score.mode_log[-1][1] if score.mode_log else 'none'})"
+            if ending is not None:
+                reason = ending
                 break
             if silent > allowed_silence:
                 reason = f"no ground truth for {silent:.0f} s"

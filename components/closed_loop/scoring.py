@@ -219,16 +219,13 @@ class RunScore:
         rest_at = self.time_to_rest_s()
         return 0.0 if rest_at is None else max(0.0, self.sim_time_s - max(rest_at, since_s))
 
-    def docked_for_s(self) -> float:
-        """How long the controller has said PARKED with the robot at rest throughout, up to now (0 when
-        either is not so now): a law that stops short of the tolerance by design (Park–Kuipers, at 5 cm)
-        is done then, though never parked within it."""
+    def docked_for_s(self, since_s: float = 0.0) -> float:
+        """How long the controller has said PARKED with the robot at rest throughout, up to now, counted from
+        `since_s` at the earliest (0 when either is not so now): a law that stops short of the tolerance by
+        design (Park–Kuipers, at 5 cm) is done then, though never parked within it."""
         if not self.mode_log or self.mode_log[-1][1] != ControllerMode.PARKED.value:
             return 0.0
-        rest_at = self.time_to_rest_s()
-        if rest_at is None:
-            return 0.0
-        return max(0.0, self.sim_time_s - max(rest_at, self.mode_log[-1][0]))
+        return self.at_rest_for_s(since_s=max(since_s, self.mode_log[-1][0]))
 
     def failure_reason(self) -> str | None:
         if self.time_to_park_s() is not None:
