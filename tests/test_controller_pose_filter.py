@@ -260,3 +260,39 @@ def test_a_pose_the_estimator_itself_calls_too_uncertain_is_neither_acted_on_nor
         assert pose_filter.update(noisy(wrong), loose) is Verdict.UNCERTAIN
     assert math.hypot(pose_filter.estimate.t_x - truth.t_x, pose_filter.estimate.t_y - truth.t_y) < 0.005
     assert pose_filter.rejected_in_a_row == 60  # the law brakes after max_rejected of them
+
+
+@pytest.mark.parametrize(("v", "omega"), [(0.3, 0.0), (-0.2, 0.3), (0.05, 0.8)])
+def test_the_filter_expects_the_heading_error_the_floors_slip_gives_the_odometry(v: float, omega: float) -> None:
+    """The simulator's floor (sim/robot.py: each wheel's ground distance a random walk in the distance it rolls,
+    independent of this filter) against the encoders' account of the same 0.1 s: the filter's predicted heading
+    variance is the spread the slip really gives, not the odometry_fraction share (0.02° at 0.3 m/s straight:
+    it rejected the true pose after such a stretch, the slip being 0.07°)."""
+    from interfaces.diff_drive import DiffDriveGeometry
+    from sim.robot import DiffDriveRobot, DriveParams, MotorParams, OdometryNoise
+
+    geometry = DiffDriveGeometry(wheel_radius_m=0.08, track_width_m=0.40)
+    instant = MotorParams(time_constant_s=0.0, max_acceleration_turns_s2=1e9, max_velocity_turns_s=1e6)
+    params = DriveParams(geometry, 10.0, 1, -1, instant)
+    period = 0.1
+    errors, arcs = [], []
+    for seed in range(300):
+        robot = DiffDriveRobot(params, Pose2D(0.0, 0.0, 0.0), OdometryNoise(slip_sigma_per_sqrt_m=0.002, seed=seed))
+        robot.set_twist_setpoints(v, omega)
+        robot.left.velocity_turns_s, robot.right.velocity_turns_s = robot.left.setpoint_turns_s, robot.right.setpoint_turns_s
+        before = (robot.left.position_turns, robot.right.position_turns)
+        robot.advance(period, 0.001)
+        counted = geometry.pose_increment(params.wheel_rad(robot.left.position_turns - before[0], params.left_direction),
+                                          params.wheel_rad(robot.right.position_turns - before[1], params.right_direction))
+        errors.append(math.remainder(counted.yaw - robot.pose.yaw, math.tau))
+        arcs.append(counted)
+    measured_sigma = float(np.std(errors))
+    assert measured_sigma > math.radians(0.01)  # the floor does slip: the check below is not vacuous
+
+    flt = PoseFilter(FilterParameters(odometry_fraction=0.0, slip_sigma_per_sqrt_m=0.002, track_width_m=0.40,
+                                      object_sigma_theta=1e-12, object_sigma_xy=1e-12, confirm_frames=1))
+    flt.update(RelativePose(0.0, 1.0, 0.0), np.diag([1e-12, 1e-12, 1e-12]))
+    before_variance = flt.covariance[0, 0]
+    flt.predict_measured(arcs[0], period)
+    predicted_sigma = math.sqrt(flt.covariance[0, 0] - before_variance)
+    assert predicted_sigma == pytest.approx(measured_sigma, rel=0.2)

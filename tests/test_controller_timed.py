@@ -148,6 +148,18 @@ def test_selected_by_the_config_and_bad_input_is_a_clear_error() -> None:
         build_law(ControllerConfig(law="practical", timed={"v_max": 0.3}))
     with pytest.raises(ControllerInputError):
         law.step(RelativePose(math.nan, 1.0, 0.0), 1.0 / 30.0)
+
+
+def test_the_filter_table_sets_the_robots_noise_model_and_keeps_the_laws_pose_noise() -> None:
+    law = build_law(ControllerConfig(law="timed", timed={"noise_theta": 0.003,
+                                                         "filter": {"track_width_m": 0.55, "slip_sigma_per_sqrt_m": 0.004}}))
+    assert isinstance(law, TimedController)
+    used = law.params.filter_parameters
+    assert (used.track_width_m, used.slip_sigma_per_sqrt_m, used.noise_theta) == (0.55, 0.004, 0.003)
+    for bad, message in (({"track_widht_m": 0.5}, "unknown keys"), ({"track_width_m": -0.5}, "positive"),
+                         ({"slip_sigma_per_sqrt_m": "wet"}, "timed.filter"), (0.5, "a table")):
+        with pytest.raises(ValueError, match=message):
+            build_law(ControllerConfig(law="timed", timed={"filter": bad}))
     with pytest.raises(ControllerInputError):
         law.step(RelativePose(0.0, 1.0, 0.0), 0.0)
     with pytest.raises(ValueError):

@@ -29,6 +29,7 @@ import pytest
 from mcap.reader import make_reader
 
 from components.closed_loop.replay_cores import replay_cores
+from components.closed_loop.replay_filter import parse_setting, replay_filter
 from components.closed_loop.same_frames import compare_on_recording
 from components.recorder.json_view import check_foxglove_schema
 from interfaces import wire
@@ -180,6 +181,20 @@ def test_offline_replay_of_estimator_and_controller_reproduces_the_recorded_comm
     result = replay_cores(recorded_run["out"] / "run.mcap")  # type: ignore[operator]
     assert result.poses_compared > 50 and result.steps_compared > 50 and result.commands_compared > 50
     assert result.identical, result.text()
+
+
+def test_the_filter_replay_reproduces_the_acted_on_poses_and_applies_a_changed_setting(
+        recorded_run: dict[str, object]) -> None:
+    """`objservo replay-filter`: as recorded, the law's estimates are the recorded acted-on poses; a filter
+    that needs ten consistent poses to acquire acts on fewer frames than the run's (three)."""
+    path = recorded_run["out"] / "run.mcap"  # type: ignore[operator]
+    same = replay_filter(path, {})
+    assert same["as_recorded_identical"]
+    assert same["replayed"] == same["recorded"] and same["recorded"]["all"]["samples"] > 100
+    slower = replay_filter(path, dict([parse_setting("confirm_frames=10")]))
+    assert slower["replayed"]["all"]["samples"] <= same["recorded"]["all"]["samples"] - 7
+    with pytest.raises(ValueError, match="unknown keys"):
+        replay_filter(path, {"no_such_field": 1.0})
 
 
 def test_full_matching_on_the_recorded_frames_is_scored_beside_the_loops_own_pose(

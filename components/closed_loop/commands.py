@@ -165,6 +165,27 @@ def _run_same_frames(args: argparse.Namespace) -> int:
     return 0
 
 
+def _configure_replay_filter(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("files", type=Path, nargs="+", metavar="FILE",
+                        help="simulated runs' recordings with their configs attached (objservo sim's run.mcap)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="settings",
+                        help="a pose-filter field (components/controller/pose_filter.py FilterParameters) to change, "
+                             "e.g. slip_sigma_per_sqrt_m=0; repeatable")
+    parser.add_argument("--json", action="store_true", help="print one JSON document instead of the table")
+
+
+def _run_replay_filter(args: argparse.Namespace) -> int:
+    from components.closed_loop.replay_filter import format_markdown, parse_setting, replay_filter
+
+    try:
+        settings = dict(parse_setting(text) for text in args.settings)
+        results = [replay_filter(path, settings) for path in args.files]
+    except (ValueError, OSError) as error:
+        raise SystemExit(f"objservo replay-filter: {error}") from None
+    print(json.dumps(results, indent=2) if args.json else format_markdown(results))
+    return 0 if all(result["as_recorded_identical"] for result in results) else 1
+
+
 def _configure_teach_back(parser: argparse.ArgumentParser) -> None:
     from interfaces import session
 
@@ -329,6 +350,9 @@ def register(registry) -> None:  # noqa: ANN001 - components.cli.CommandRegistry
                  "DIR/fleet.json", _configure_fleet, _run_fleet)
     registry.add("sim-score", "score a simulated run from ground truth (the process that ends `objservo sim`)",
                  _configure_score, _run_score)
+    registry.add("replay-filter", "a recorded run's poses through its law with other pose-filter settings: the "
+                 "acted-on pose's error against the ground truth, as recorded and as replayed", _configure_replay_filter,
+                 _run_replay_filter)
     registry.add("same-frames", "the pose a recorded run estimated against full matching on the very same "
                  "frames, both scored against the ground truth", _configure_same_frames, _run_same_frames)
     registry.add("replay-cores", "feed a recorded run's inputs through the estimator and controller cores and compare "

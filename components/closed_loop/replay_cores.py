@@ -27,14 +27,15 @@ from __future__ import annotations
 import math
 import tempfile
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import msgspec
 from mcap.reader import make_reader
 
-from components.controller.base import STOP, ControllerInputError
+from components.controller.base import STOP, Command, Controller, ControllerInputError
 from components.controller.config import ControllerConfig, build_law, check
 from components.controller.loop import LoopTiming, step_law
 from components.estimator.config import EstimatorConfig
@@ -104,13 +105,70 @@ def _same(a: float, b: float) -> bool:
     return a == b or (math.isnan(a) and math.isnan(b))
 
 
-def replay_cores(path: Path) -> CoreReplay:
-    recorded, attachments = _read(path)
+@dataclass(frozen=True)
+class LawStep:
+    """One step of the law as the recorded controller took it, replayed."""
+
+    state: m.ControllerState  # the recorded step
+    stamp: int  # the camera stamp of its pose
+    command: Command
+    mode: m.ControllerMode
+    missing_pose: bool = False  # the recording has no valid pose for a step it shows (not replayed)
+
+
+def replay_law(recorded: dict[str, list[msgspec.Struct]], law: Controller, controller_config: ControllerConfig,
+               poses: dict[int, RelativePose], covariances: dict[int, tuple[float, ...]]) -> Iterator[LawStep]:
+    """Step `law` on `poses` in the order the recorded `controller/state` shows the controller ran, with
+    ControlLoop's rules: a reset after IDLE, STALE or LOST, dt from camera stamps, clamped; the odometry's
+    motion as the recorded state says the controller used it (which driver samples had arrived is the
+    wall clock's, so it is read from the recording, as the frames skipped are)."""
+    timing = LoopTiming(max_pose_age_s=controller_config.max_pose_age_s, nominal_dt_s=controller_config.nominal_dt_s,
+                        max_dt_s=controller_config.max_dt_s)  # as the controller's node builds it
+    interrupted = True
+    used_stamp: int | None = None
+    for state in sorted(recorded["controller/state"], key=lambda s: s.header.seq):  # type: ignore[attr-defined]
+        assert isinstance(state, m.ControllerState)
+        stamp = state.header.source_stamp_ns
+        rejected = state.mode is m.ControllerMode.LOST and state.detail.startswith("pose rejected by the law")
+        if state.mode in HOLD_MODES and not rejected:
+            interrupted = True
+            continue
+        pose = poses.get(stamp)
+        if pose is None:
+            yield LawStep(state, stamp, STOP, state.mode, missing_pose=True)
+            interrupted = True
+            continue
+        if interrupted:
+            law.reset()
+            dt = timing.nominal_dt_s
+        else:
+            assert used_stamp is not None
+            dt = min(max((stamp - used_stamp) * 1e-9, timing.min_dt_s), timing.max_dt_s)
+        try:
+            moved = (Pose2D(state.moved_x, state.moved_y, state.moved_yaw)
+                     if state.odometry_used and not interrupted else None)
+            command = step_law(law, pose, dt, covariances.get(stamp), moved)
+            mode = law.mode
+        except ControllerInputError:
+            command, mode = STOP, m.ControllerMode.LOST
+        if rejected:
+            interrupted = True
+        else:
+            interrupted = False
+            used_stamp = stamp
+        yield LawStep(state, stamp, command, mode)
+
+
+def law_from_attachments(attachments: dict[str, bytes],
+                         edit: Callable[[ControllerConfig], ControllerConfig] = lambda config: config,
+                         ) -> tuple[Controller, ControllerConfig, EstimatorConfig, Any]:
+    """The recorded run's law as its controller node built it (with the taught model, for the keep-in-view
+    guard), from the configs `objservo sim` attaches; `edit` may change the controller's config first.
+    Also the estimator's config and the taught model."""
     needed = ("config/estimator.toml", "config/controller.toml")
     missing = [name for name in needed if name not in attachments]
     if missing:
-        raise ValueError(f"{path}: attachments {missing} are missing (record with --attach DIR/config)")
-    result = CoreReplay()
+        raise ValueError(f"attachments {missing} are missing (record with --attach DIR/config)")
     with tempfile.TemporaryDirectory() as folder:
         config_dir = Path(folder) / "config"
         config_dir.mkdir()
@@ -119,11 +177,20 @@ def replay_cores(path: Path) -> CoreReplay:
                 (config_dir / name.removeprefix("config/")).write_bytes(data)
         estimator_config = load_toml_config(config_dir / "estimator.toml", EstimatorConfig)
         model = load_model(config_dir / Path(estimator_config.model).name)
-        controller_config = load_toml_config(config_dir / "controller.toml", ControllerConfig)
+        controller_config = edit(load_toml_config(config_dir / "controller.toml", ControllerConfig))
         check(controller_config)
-        # As the controller's node builds it: with the taught model, for its keep-in-view guard.
         law = build_law(controller_config, str(config_dir / Path(controller_config.model).name)
                         if controller_config.model else "")
+    return law, controller_config, estimator_config, model
+
+
+def replay_cores(path: Path) -> CoreReplay:
+    recorded, attachments = _read(path)
+    try:
+        law, controller_config, estimator_config, model = law_from_attachments(attachments)
+    except ValueError as error:
+        raise ValueError(f"{path}: {error}") from None
+    result = CoreReplay()
 
     # --- estimator -----------------------------------------------------------------------
     estimator = PoseEstimator(model, estimator_config)
@@ -165,49 +232,16 @@ def replay_cores(path: Path) -> CoreReplay:
             result.pose_mismatches.append(f"{where}: (θ, t_x, t_y) {ours[:3]} vs recorded {theirs[:3]}")
 
     # --- controller ----------------------------------------------------------------------
-    interrupted = True
-    used_stamp: int | None = None
     commands_by_stamp: dict[int, tuple[float, float]] = {}
-    timing = LoopTiming(max_pose_age_s=controller_config.max_pose_age_s, nominal_dt_s=controller_config.nominal_dt_s,
-                        max_dt_s=controller_config.max_dt_s)  # as the controller's node builds it
-    min_dt, max_dt, nominal = timing.min_dt_s, timing.max_dt_s, timing.nominal_dt_s
-    states = sorted(recorded["controller/state"], key=lambda s: s.header.seq)  # type: ignore[attr-defined]
-    for state in states:
-        assert isinstance(state, m.ControllerState)
-        stamp = state.header.source_stamp_ns
-        rejected = state.mode is m.ControllerMode.LOST and state.detail.startswith("pose rejected by the law")
-        if state.mode in HOLD_MODES and not rejected:
-            interrupted = True
+    for step in replay_law(recorded, law, controller_config, given, covariances):
+        if step.missing_pose:
+            result.step_mismatches.append(f"law step on frame {step.stamp}: no valid recorded pose for it")
             continue
-        pose = given.get(stamp)
-        if pose is None:
-            result.step_mismatches.append(f"law step on frame {stamp}: no valid recorded pose for it")
-            interrupted = True
-            continue
-        if interrupted:
-            law.reset()
-            dt = nominal
-        else:
-            assert used_stamp is not None
-            dt = min(max((stamp - used_stamp) * 1e-9, min_dt), max_dt)
-        try:
-            # The odometry's motion the controller used: which driver samples had arrived is the wall
-            # clock's, so it is read from the recording (ControllerState.moved_*) as the skipped frames are.
-            moved = (Pose2D(state.moved_x, state.moved_y, state.moved_yaw)
-                     if state.odometry_used and not interrupted else None)
-            command = step_law(law, pose, dt, covariances.get(stamp), moved)
-            mode = law.mode
-        except ControllerInputError:
-            command, mode = STOP, m.ControllerMode.LOST
         result.steps_compared += 1
-        if rejected:
-            interrupted = True
-        else:
-            interrupted = False
-            used_stamp = stamp
-        commands_by_stamp[stamp] = (command.v, command.omega)
+        state, command, mode = step.state, step.command, step.mode
+        commands_by_stamp[step.stamp] = (command.v, command.omega)
         if (command.v, command.omega, mode) != (state.v, state.omega, state.mode):
-            result.step_mismatches.append(f"law step on frame {stamp}: ({command.v!r}, {command.omega!r}, "
+            result.step_mismatches.append(f"law step on frame {step.stamp}: ({command.v!r}, {command.omega!r}, "
                                           f"{mode.value}) vs recorded ({state.v!r}, {state.omega!r}, "
                                           f"{state.mode.value})")
     for command_message in recorded["controller/cmd_vel"]:

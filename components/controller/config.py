@@ -127,10 +127,13 @@ def build_law(config: ControllerConfig, model_path: str = ""):  # noqa: ANN201 -
         if unknown:
             raise ValueError(f"practical: unknown keys {sorted(unknown)}; known: {sorted(known)}")
         overrides = dict(config.practical)
-        if isinstance(overrides.get("filter"), dict):
-            from components.controller.pose_filter import FilterParameters
+        if "filter" in overrides:
+            from components.controller.pose_filter import filter_parameters_from_table
 
-            overrides["filter"] = FilterParameters(**overrides["filter"])
+            defaults = PracticalParameters()
+            overrides["filter"] = filter_parameters_from_table(
+                overrides["filter"], "practical.filter", float(overrides.get("noise_xy", defaults.noise_xy)),
+                float(overrides.get("noise_theta", defaults.noise_theta)))
         if model_path:
             overrides["view"] = _view_model(model_path)
         return PracticalController(PracticalParameters(**overrides))

@@ -13,7 +13,13 @@ Q has two parts:
 
 - robot motion: the wheels do not do exactly what was commanded (motor lag, slip): σ =
   `motion_fraction` of the commanded translation and rotation (`odometry_fraction` of the
-  measured one), the rotation error also swinging the goal's position by |t|·δφ;
+  measured one), the rotation error also swinging the goal's position by |t|·δφ; and the
+  floor's slip under each wheel, a random walk in the distance it rolls (σ =
+  `slip_sigma_per_sqrt_m` · √|d_wheel|, the two wheels independent): over one camera period
+  it is a larger share of the motion than of a metre (0.35 mm of 3 cm against 2 mm of 1 m),
+  and in heading it is √(σ_L² + σ_R²)/`track_width_m` — 0.07° per 0.1 s of driving at 0.3 m/s,
+  four times the share above, measured between the encoders and the simulator's truth
+  (the filter trusted the odometry's heading to 0.02° and rejected the true pose after it);
 - predicting with the commands, when the command acted: the camera-to-wheel delay varies (load, motor lag) by
   `delay_sigma_s`; over an interval in which the command changed from c₀ to c₁ the motion
   is uncertain by σ_τ·|c₁ − c₀| (reversing or swinging the camera at 3 m, the prediction
@@ -49,6 +55,7 @@ moving one.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass
@@ -62,7 +69,7 @@ from .base import STOP, Command
 from .kinematics import arc_increment, relative_pose_after
 
 __all__ = ["DelayedPoseFilter", "FilterParameters", "PoseFilter", "Verdict", "covariance_matrix",
-           "filter_parameters_for"]
+           "filter_parameters_for", "filter_parameters_from_table"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -88,8 +95,13 @@ class FilterParameters:
     # σ of the moment a command starts to act [s] (the camera-to-wheel latency varies with load, the motors
     # lag): where the command changes within an interval, the motion over it is uncertain by σ·Δv, σ·Δω.
     delay_sigma_s: float = 0.05
-    # σ of the encoders' account of the motion, per unit of it (wheel radii, slip, 50 Hz samples interpolated)
+    # σ of the encoders' account of the motion, per unit of it (wheel radii, 50 Hz samples interpolated)
     odometry_fraction: float = 0.01
+    # The floor's slip under each wheel [m per √m rolled] (a random walk: sim/robot.py's model, whose
+    # default is the same 2 mm after 1 m) and the distance between the wheels it turns the robot by
+    # (the motor driver's geometry.track_width_m).
+    slip_sigma_per_sqrt_m: float = 0.002
+    track_width_m: float = 0.40
     object_sigma_xy: float = 0.001  # random walk of a standing object [m/√s] (q = 1)
     object_sigma_theta: float = math.radians(0.02)  # [rad/√s]
     q_max: float = 1e6  # q at most: σ_xy·√q_max = 1 m/√s (a bed pushed 0.5 m and 25° in 1.5 s)
@@ -114,14 +126,15 @@ class FilterParameters:
         positive = (self.noise_xy, self.noise_theta, self.min_sigma_xy, self.min_sigma_theta, self.covariance_scale,
                     self.object_sigma_xy, self.object_sigma_theta, self.q_max, self.nis_high, self.gate_chi2,
                     self.candidate_speed, self.candidate_turn_rate, self.max_jump_xy, self.max_jump_theta,
-                    self.max_sigma_xy, self.max_sigma_theta)  # fmt: skip
+                    self.max_sigma_xy, self.max_sigma_theta, self.track_width_m)  # fmt: skip
         if not all(value > 0 and math.isfinite(value) for value in positive):
             raise ValueError(f"filter noise levels, gates and speeds must be positive and finite: {self}")
         if not (self.motion_fraction >= 0 and self.delay_sigma_s >= 0 and self.odometry_fraction >= 0
+                and self.slip_sigma_per_sqrt_m >= 0 and math.isfinite(self.slip_sigma_per_sqrt_m)
                 and 0 < self.nis_smoothing <= 1 and self.q_max >= 1
                 and self.confirm_frames >= 1):
-            raise ValueError(f"filter: motion_fraction, delay_sigma_s, odometry_fraction ≥ 0, nis_smoothing in (0, 1], q_max ≥ 1, "
-                             f"confirm_frames ≥ 1: {self}")
+            raise ValueError(f"filter: motion_fraction, delay_sigma_s, odometry_fraction, slip_sigma_per_sqrt_m ≥ 0, "
+                             f"nis_smoothing in (0, 1], q_max ≥ 1, confirm_frames ≥ 1: {self}")
 
 
 def filter_parameters_for(given: FilterParameters | None, noise_xy: float, noise_theta: float) -> FilterParameters:
@@ -130,6 +143,23 @@ def filter_parameters_for(given: FilterParameters | None, noise_xy: float, noise
     if given is not None:
         return given
     return FilterParameters(noise_xy=max(noise_xy, 1e-6), noise_theta=max(noise_theta, 1e-8))
+
+
+def filter_parameters_from_table(table: object, where: str, noise_xy: float, noise_theta: float) -> FilterParameters:
+    """A config file's filter table (FilterParameters fields by name, angles in radians), checked; the fields
+    it leaves out as filter_parameters_for gives them (the law's pose noise for poses without a covariance)."""
+    if isinstance(table, FilterParameters):
+        return table
+    if not isinstance(table, dict):
+        raise ValueError(f"{where}: a table of FilterParameters fields, got {table!r}")
+    known = set(FilterParameters.__dataclass_fields__)
+    unknown = set(table) - known
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {sorted(unknown)}; known: {sorted(known)}")
+    try:
+        return dataclasses.replace(filter_parameters_for(None, noise_xy, noise_theta), **table)
+    except TypeError as error:  # a value of the wrong type
+        raise ValueError(f"{where}: {error}") from None
 
 
 def covariance_matrix(flat: tuple[float, ...] | list[float] | None) -> FloatArray | None:
@@ -163,12 +193,19 @@ class _Track:
         self.frames = 1
         self.age_s = 0.0  # since its first measurement
 
-    def predict(self, arc: Pose2D, dt: float, object_q: FloatArray, motion_fraction: float) -> None:
-        """The body moved by `arc` (its frame before: x forward, y left) over dt, known to motion_fraction."""
+    def predict(self, arc: Pose2D, dt: float, object_q: FloatArray, motion_fraction: float,
+                slip: tuple[float, float] = (0.0, 1.0)) -> None:
+        """The body moved by `arc` (its frame before: x forward, y left) over dt, known to motion_fraction,
+        on a floor that slips by slip = (σ per √m rolled per wheel, track width)."""
         c, s = math.cos(arc.yaw), math.sin(arc.yaw)
         f = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-        sigma_d = motion_fraction * math.hypot(arc.x, arc.y)
-        sigma_phi = motion_fraction * abs(arc.yaw) + 0.5 * motion_fraction * sigma_d
+        distance = math.hypot(arc.x, arc.y)
+        slip_sigma, track = slip
+        # The wheels rolled d ∓ φ·b/2; their slips' variances add, σ² ∝ the distance each rolled.
+        rolled = abs(distance - 0.5 * arc.yaw * track) + abs(distance + 0.5 * arc.yaw * track)
+        slip_variance = slip_sigma**2 * rolled
+        sigma_d = math.sqrt((motion_fraction * distance) ** 2 + 0.25 * slip_variance)
+        sigma_phi = math.sqrt((motion_fraction * abs(arc.yaw)) ** 2 + slip_variance / track**2)
         self.pose = relative_pose_after(self.pose, arc)
         self.covariance = f @ self.covariance @ f.T + object_q
         self.add_motion_noise(sigma_d, sigma_phi)
@@ -276,10 +313,11 @@ class PoseFilter:
         self._predict_arc(arc_increment(command, dt), dt, self.params.motion_fraction)
 
     def _predict_arc(self, arc: Pose2D, dt: float, fraction: float) -> None:
+        slip = (self.params.slip_sigma_per_sqrt_m, self.params.track_width_m)
         if self._track is not None:
-            self._track.predict(arc, dt, self._object_q(dt, self.q_scale), fraction)
+            self._track.predict(arc, dt, self._object_q(dt, self.q_scale), fraction, slip)
         if self._candidate is not None:
-            self._candidate.predict(arc, dt, self._candidate_q(dt), fraction)
+            self._candidate.predict(arc, dt, self._candidate_q(dt), fraction, slip)
 
     def update(self, measured: RelativePose, covariance: FloatArray | None = None) -> Verdict:
         with np.errstate(all="ignore"):  # absurd inputs (±1e300) give inf/NaN: handled below, not warned

@@ -99,7 +99,14 @@ from .base import (
     validate_pose,
 )
 from .kinematics import predict_relative_pose
-from .pose_filter import DelayedPoseFilter, FilterParameters, Verdict, covariance_matrix, filter_parameters_for
+from .pose_filter import (
+    DelayedPoseFilter,
+    FilterParameters,
+    Verdict,
+    covariance_matrix,
+    filter_parameters_for,
+    filter_parameters_from_table,
+)
 from .view import ViewModel, keep_in_view
 
 __all__ = [
@@ -658,11 +665,16 @@ def timed_controller_from_overrides(overrides: dict[str, object], view_model: Vi
                                     object_distance: float | None = None) -> TimedController:
     """The controller of `[timed]` in the controller's config: TimedParameters fields by name; the taught
     model's view and object distance (unless the config sets it) from the caller."""
-    known = set(TimedParameters.__dataclass_fields__) - {"view_model", "filter"}
+    known = set(TimedParameters.__dataclass_fields__) - {"view_model"}
     unknown = set(overrides) - known
     if unknown:
         raise ValueError(f"timed: unknown keys {sorted(unknown)}; known: {sorted(known)}")
     values = dict(overrides)
+    if "filter" in values:  # [timed.filter]: FilterParameters fields by name (the robot's track, its floor)
+        defaults = TimedParameters()
+        values["filter"] = filter_parameters_from_table(values["filter"], "timed.filter",
+                                                        float(values.get("noise_xy", defaults.noise_xy)),  # type: ignore[arg-type]
+                                                        float(values.get("noise_theta", defaults.noise_theta)))  # type: ignore[arg-type]
     if object_distance is not None:
         values.setdefault("object_distance", object_distance)
     try:
