@@ -129,14 +129,38 @@ def test_the_final_rotation_never_overshoots() -> None:
     assert controller.phase is TimedPhase.PARKED and min(yaws) >= 0.0 and pose.yaw < math.radians(0.15)
 
 
-@given(error=st.floats(-10.0, 10.0), dt=st.floats(1e-3, 0.2), rate_max=st.floats(1e-3, 5.0),
-       decel=st.floats(1e-3, 5.0), settle=st.floats(1.0, 10.0))
-def test_the_rest_to_rest_step_never_overshoots(error: float, dt: float, rate_max: float, decel: float,
-                                                settle: float) -> None:
-    rate = rest_to_rest_rate(error, dt, rate_max, decel, settle)
+@given(error=st.floats(-10.0, 10.0), rate_max=st.floats(1e-3, 5.0), decel=st.floats(1e-3, 5.0),
+       horizon=st.floats(1e-3, 2.0))
+def test_the_rest_to_rest_step_never_overshoots(error: float, rate_max: float, decel: float, horizon: float) -> None:
+    rate = rest_to_rest_rate(error, rate_max, decel, horizon)
     assert abs(rate) <= rate_max
-    assert abs(rate * dt) <= abs(error) / settle + 1e-15
+    assert abs(rate) * horizon <= abs(error) * (1 + 1e-12)
     assert rate == 0.0 or math.copysign(1.0, rate) == math.copysign(1.0, error)
+
+
+@pytest.mark.parametrize("rate_hz", [10.0, 30.0])
+@pytest.mark.parametrize(("start", "name"), [(Pose2D(0.0, 0.0, math.radians(12.0)), "a 12° final rotation"),
+                                             (Pose2D(-0.16, 0.0, 0.0), "the last 16 cm straight in")])
+def test_the_terminal_branches_are_fast_at_ten_hertz_and_never_overshoot(rate_hz: float, start: Pose2D,
+                                                                         name: str) -> None:
+    """The terminal branches close at most error/horizon per step, the horizon a period plus the delay's
+    variation: with the commands acting two periods and the motors' lag late (modelled), a 12° turn or a
+    16 cm drive ends in the tolerance without crossing the goal; the turn in under twice the turn–drive–turn
+    time at 10 Hz as at 30 Hz (closing a quarter per period, 10 Hz took 1.8 s, 2.8× its floor of 0.65 s)."""
+    conditions = BenchConditions(rate_hz=rate_hz, duration_s=8.0)
+    controller, limits = make_law("timed", conditions)
+    signs = []
+    run = simulate_parking(controller, limits, start, GOAL, conditions, seed=3,
+                           on_step=lambda t, pose, command: signs.append(
+                               (relative_camera_pose(pose, GOAL).theta, relative_camera_pose(pose, GOAL).t_x)))
+    assert run["park_s"] is not None and run["final_xy_mm"] < 10.0 and run["final_heading_deg"] < 0.5, run
+    if start.yaw != 0.0:  # the turn; the last centimetres straight in are paced by the pose noise at 10 Hz
+        reference = turn_drive_turn(start, GOAL, OUR_LIMITS).total_s
+        assert run["park_s"] <= 2.0 * reference + 3.0 / rate_hz, (name, run["park_s"], reference)
+    # Never across the goal by more than the parking tolerance (the pose noise is 2 mm / 0.05°).
+    theta0, tx0 = relative_camera_pose(start, GOAL).theta, relative_camera_pose(start, GOAL).t_x
+    assert all(theta * math.copysign(1.0, theta0) > -math.radians(0.15) for theta, _ in signs if theta0 != 0.0)
+    assert all(tx * math.copysign(1.0, tx0) > -0.003 for _, tx in signs if tx0 != 0.0)
 
 
 def test_selected_by_the_config_and_bad_input_is_a_clear_error() -> None:

@@ -32,7 +32,8 @@ towards the object, y to the left, heading φ; the goal at the origin):
    field-of-view bound follow its edge (Bhattacharya, Murrieta-Cid & Hutchinson,
    IEEE T-RO 2007); the clamp does that.
 3. Speed for time: v = v_max, cut by the braking curve √(2·b·a_max·d) on the
-   distance d to the goal, by d/(settle·dt) so the last steps never overshoot with
+   distance d to the goal, by d/horizon (the period plus `settle_margin_s`, at least two
+   periods) so the last steps never overshoot with
    the loop's delay, by cos²(heading error) so it turns before it drives, and, closing
    in, by `pursuit_margin`·k·d so the pursued point's bearing (turning at v·sin e/d)
    stays within what the heading loop follows; ω = k·(heading error), capped the same
@@ -163,7 +164,13 @@ class TimedParameters:
     accel_max: float = 1.0
     alpha_max: float = 2.0
     braking_fraction: float = 0.5
-    settle_periods: float = 4.0
+    # A command is held until the next pose's command acts: one period, longer by the variation of the loop's
+    # delay (the filter's delay_sigma_s is 50 ms: 2σ) or by a frame dropped before the estimator (two
+    # periods).  Each step closes at most error/horizon, so a command that acts that much longer still
+    # stops short.  In periods this was 4 whatever the frame rate: at 10 Hz the terminal branches closed a
+    # quarter of the error per 0.1 s, a 0.4 s time constant where 0.2 s is as safe (suite seed 2: 1.7 s of
+    # final rotation for 12°, 2.2 s closing the last 0.16 m).
+    settle_margin_s: float = 0.1
     k_heading: float = 4.0
     heading_delay_margin: float = 0.5
     pursuit_margin: float = 0.5
@@ -229,7 +236,7 @@ class TimedParameters:
         if not (self.moving_window_s > 0 and self.moving_xy > 0 and self.moving_theta > 0
                 and 0 <= self.max_moving_hold_s < math.inf):
             raise ValueError("moving_window_s, moving_xy, moving_theta > 0; max_moving_hold_s ≥ 0 and finite")
-        positive = (self.v_max, self.omega_max, self.accel_max, self.alpha_max, self.settle_periods, self.k_heading,
+        positive = (self.v_max, self.omega_max, self.accel_max, self.alpha_max, self.settle_margin_s, self.k_heading,
                     self.carrot_fraction, self.carrot_min, self.view_half_angle, self.object_distance,
                     self.park_xy, self.park_theta, self.backoff_speed, self.backoff_max, self.max_rejected,
                     self.max_object_distance)  # fmt: skip
@@ -281,11 +288,11 @@ def object_bearing(pose: RelativePose, object_distance: float) -> float:
     return math.atan2(y, x)
 
 
-def rest_to_rest_rate(error: float, dt: float, rate_max: float, decel: float, settle_periods: float) -> float:
+def rest_to_rest_rate(error: float, rate_max: float, decel: float, horizon_s: float) -> float:
     """The rate that closes `error` as fast as the limits allow and never overshoots it: at most
-    rate_max, the braking curve √(2·decel·|error|), and |error|/(settle_periods·dt) (so a command
-    that acts a few periods late still stops short)."""
-    magnitude = min(rate_max, math.sqrt(2.0 * decel * abs(error)), abs(error) / (settle_periods * dt))
+    rate_max, the braking curve √(2·decel·|error|), and |error|/horizon_s, horizon_s being the longest
+    the command may act before a later one takes over (TimedController._horizon_s)."""
+    magnitude = min(rate_max, math.sqrt(2.0 * decel * abs(error)), abs(error) / horizon_s)
     return math.copysign(magnitude, error)
 
 
@@ -411,6 +418,10 @@ class TimedController:
         p = self.params
         return min(p.k_heading, p.heading_delay_margin / (p.motion_delay_s + dt))
 
+    def _horizon_s(self, dt: float) -> float:
+        """The longest a command sent now may act before the next one takes over (settle_margin_s)."""
+        return max(dt + self.params.settle_margin_s, 2.0 * dt)
+
     # --- the law -------------------------------------------------------------------------
 
     def _law(self, pose: RelativePose, dt: float) -> Command:
@@ -444,15 +455,15 @@ class TimedController:
         if phase is TimedPhase.REAPPROACH:
             self._reapproach_left_m -= abs(self._previous.v) * dt
             if self._reapproach_left_m > t.zero_xy:
-                speed = rest_to_rest_rate(self._reapproach_left_m, dt, p.v_max, p.braking_fraction * p.accel_max,
-                                          p.settle_periods)  # fmt: skip
+                speed = rest_to_rest_rate(self._reapproach_left_m, p.v_max, p.braking_fraction * p.accel_max,
+                                          self._horizon_s(dt))  # fmt: skip
                 # Reversing with the camera turned away from the goal's side (within the view) moves the robot
                 # back towards the axis, as a parallel park does; the next approach then needs less turning in.
                 to_object = math.atan2(-robot.y, p.object_distance - robot.x)
                 wanted = to_object + math.copysign(0.5 * p.view_half_angle, robot.y)
                 error = wrap_angle(wanted - robot.yaw)
-                omega = rest_to_rest_rate(error, dt, min(p.omega_max, k_heading * abs(error)),
-                                          p.braking_fraction * p.alpha_max, p.settle_periods)  # fmt: skip
+                omega = rest_to_rest_rate(error, min(p.omega_max, k_heading * abs(error)),
+                                          p.braking_fraction * p.alpha_max, self._horizon_s(dt))  # fmt: skip
                 return self._enter(TimedPhase.REAPPROACH, Command(-speed, omega))
         beside = abs(pose.t_y) > t.zero_xy and abs(pose.t_x) * math.tan(p.aim_max) < abs(pose.t_y)
         if closing_in and beside and position <= t.goal_xy:
@@ -483,14 +494,14 @@ class TimedController:
             pursuing = closing_in
 
         decel = p.braking_fraction * p.accel_max
-        speed = rest_to_rest_rate(distance, dt, p.v_max, decel, p.settle_periods)
+        speed = rest_to_rest_rate(distance, p.v_max, decel, self._horizon_s(dt))
         if pursuing:
             # Pursuing a point: its bearing turns at v·sin(e)/d, which the heading loop must outpace.
-            k_effective = min(k_heading, 1.0 / (p.settle_periods * dt))
+            k_effective = min(k_heading, 1.0 / self._horizon_s(dt))
             speed = math.copysign(min(abs(speed), p.pursuit_margin * k_effective * abs(distance)), speed)
         speed *= max(0.0, math.cos(heading_error)) ** 2
-        omega = rest_to_rest_rate(heading_error, dt, min(p.omega_max, k_heading * abs(heading_error)),
-                                  p.braking_fraction * p.alpha_max, p.settle_periods)  # fmt: skip
+        omega = rest_to_rest_rate(heading_error, min(p.omega_max, k_heading * abs(heading_error)),
+                                  p.braking_fraction * p.alpha_max, self._horizon_s(dt))  # fmt: skip
         return self._enter(TimedPhase.CLOSING_IN if closing_in else TimedPhase.APPROACHING, Command(speed, omega))
 
     def _settle(self, dt: float) -> Command:
@@ -567,14 +578,14 @@ class TimedController:
                 self._reapproach_left_m = self._reapproach_distance(abs(pose.t_y))
                 return self._enter(TimedPhase.REAPPROACH, STOP)
         self._driving_straight = False
-        omega = rest_to_rest_rate(aim, dt, p.omega_max, p.braking_fraction * p.alpha_max, p.settle_periods)
+        omega = rest_to_rest_rate(aim, p.omega_max, p.braking_fraction * p.alpha_max, self._horizon_s(dt))
         return self._enter(TimedPhase.CLOSING_IN, Command(0.0, omega))
 
     def _final_rotation(self, pose: RelativePose, dt: float) -> Command:
         """On the spot onto the goal's heading, rest to rest."""
         p = self.params
         decel = p.braking_fraction * p.alpha_max
-        omega = rest_to_rest_rate(-wrap_angle(pose.theta), dt, p.omega_max, decel, p.settle_periods)
+        omega = rest_to_rest_rate(-wrap_angle(pose.theta), p.omega_max, decel, self._horizon_s(dt))
         return self._enter(TimedPhase.FINAL_ROTATION, Command(0.0, omega))
 
     def _reapproach_distance(self, miss: float) -> float:
@@ -645,8 +656,8 @@ class TimedController:
             heading_wanted = min(max(0.0, to_object - p.view_half_angle), to_object + p.view_half_angle)
         heading_error = wrap_angle(heading_wanted - robot.yaw)
         k_heading = self._heading_gain(dt)
-        omega = rest_to_rest_rate(heading_error, dt, min(p.omega_max, k_heading * abs(heading_error)),
-                                  p.braking_fraction * p.alpha_max, p.settle_periods)  # fmt: skip
+        omega = rest_to_rest_rate(heading_error, min(p.omega_max, k_heading * abs(heading_error)),
+                                  p.braking_fraction * p.alpha_max, self._horizon_s(dt))  # fmt: skip
         return Command(-p.backoff_speed * max(0.0, math.cos(heading_error)) ** 2, omega)
 
     def _enter(self, phase: TimedPhase, command: Command) -> Command:
