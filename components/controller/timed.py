@@ -32,8 +32,8 @@ towards the object, y to the left, heading φ; the goal at the origin):
    field-of-view bound follow its edge (Bhattacharya, Murrieta-Cid & Hutchinson,
    IEEE T-RO 2007); the clamp does that.
 3. Speed for time: v = v_max, cut by the braking curve √(2·b·a_max·d) on the
-   distance d to the goal, by d/horizon (the period plus `settle_margin_s`, at least two
-   periods) so the last steps never overshoot with
+   distance d to the goal, by d/horizon (four periods for a drive; for a turn the period plus
+   `settle_margin_s`, at least two periods) so the last steps never overshoot with
    the loop's delay, by cos²(heading error) so it turns before it drives, and, closing
    in, by `pursuit_margin`·k·d so the pursued point's bearing (turning at v·sin e/d)
    stays within what the heading loop follows; ω = k·(heading error), capped the same
@@ -167,10 +167,14 @@ class TimedParameters:
     # A command is held until the next pose's command acts: one period, longer by the variation of the loop's
     # delay (the filter's delay_sigma_s is 50 ms: 2σ) or by a frame dropped before the estimator (two
     # periods).  Each step closes at most error/horizon, so a command that acts that much longer still
-    # stops short.  In periods this was 4 whatever the frame rate: at 10 Hz the terminal branches closed a
-    # quarter of the error per 0.1 s, a 0.4 s time constant where 0.2 s is as safe (suite seed 2: 1.7 s of
-    # final rotation for 12°, 2.2 s closing the last 0.16 m).
+    # stops short.  In periods this was 4 whatever the frame rate: at 10 Hz the turns closed a quarter of
+    # the error per 0.1 s, a 0.4 s time constant where 0.2 s is as safe (suite seed 2: 1.7 s of final
+    # rotation for 12°).
     settle_margin_s: float = 0.1
+    # A drive keeps at least four periods: with 0.2 s at 10 Hz the robot ran 10 mm past the goal (suite seed 2,
+    # twice in one run: final rotation → in Γ → final rotation), the wheels' acceleration limit lagging a
+    # braking from 0.3 m/s by more than the modelled delay; a turn on the spot asks little of the wheels.
+    drive_settle_periods: float = 4.0
     k_heading: float = 4.0
     heading_delay_margin: float = 0.5
     pursuit_margin: float = 0.5
@@ -236,7 +240,7 @@ class TimedParameters:
         if not (self.moving_window_s > 0 and self.moving_xy > 0 and self.moving_theta > 0
                 and 0 <= self.max_moving_hold_s < math.inf):
             raise ValueError("moving_window_s, moving_xy, moving_theta > 0; max_moving_hold_s ≥ 0 and finite")
-        positive = (self.v_max, self.omega_max, self.accel_max, self.alpha_max, self.settle_margin_s, self.k_heading,
+        positive = (self.v_max, self.omega_max, self.accel_max, self.alpha_max, self.settle_margin_s, self.drive_settle_periods, self.k_heading,
                     self.carrot_fraction, self.carrot_min, self.view_half_angle, self.object_distance,
                     self.park_xy, self.park_theta, self.backoff_speed, self.backoff_max, self.max_rejected,
                     self.max_object_distance)  # fmt: skip
@@ -419,8 +423,12 @@ class TimedController:
         return min(p.k_heading, p.heading_delay_margin / (p.motion_delay_s + dt))
 
     def _horizon_s(self, dt: float) -> float:
-        """The longest a command sent now may act before the next one takes over (settle_margin_s)."""
+        """The longest a turn sent now may act before the next one takes over (settle_margin_s)."""
         return max(dt + self.params.settle_margin_s, 2.0 * dt)
+
+    def _drive_horizon_s(self, dt: float) -> float:
+        """The same for a drive, at least settle_periods (drive_settle_periods) periods."""
+        return max(self._horizon_s(dt), self.params.drive_settle_periods * dt)
 
     # --- the law -------------------------------------------------------------------------
 
@@ -456,7 +464,7 @@ class TimedController:
             self._reapproach_left_m -= abs(self._previous.v) * dt
             if self._reapproach_left_m > t.zero_xy:
                 speed = rest_to_rest_rate(self._reapproach_left_m, p.v_max, p.braking_fraction * p.accel_max,
-                                          self._horizon_s(dt))  # fmt: skip
+                                          self._drive_horizon_s(dt))  # fmt: skip
                 # Reversing with the camera turned away from the goal's side (within the view) moves the robot
                 # back towards the axis, as a parallel park does; the next approach then needs less turning in.
                 to_object = math.atan2(-robot.y, p.object_distance - robot.x)
@@ -494,10 +502,10 @@ class TimedController:
             pursuing = closing_in
 
         decel = p.braking_fraction * p.accel_max
-        speed = rest_to_rest_rate(distance, p.v_max, decel, self._horizon_s(dt))
+        speed = rest_to_rest_rate(distance, p.v_max, decel, self._drive_horizon_s(dt))
         if pursuing:
             # Pursuing a point: its bearing turns at v·sin(e)/d, which the heading loop must outpace.
-            k_effective = min(k_heading, 1.0 / self._horizon_s(dt))
+            k_effective = min(k_heading, 1.0 / self._drive_horizon_s(dt))
             speed = math.copysign(min(abs(speed), p.pursuit_margin * k_effective * abs(distance)), speed)
         speed *= max(0.0, math.cos(heading_error)) ** 2
         omega = rest_to_rest_rate(heading_error, min(p.omega_max, k_heading * abs(heading_error)),
