@@ -16,7 +16,7 @@ import pytest
 from components.controller.base import Command
 from components.controller.kinematics import integrate_unicycle
 from components.controller.loop import ControlLoop, LoopTiming, PoseSample
-from components.controller.odometry import OdometryHistory, OdometrySample
+from components.controller.odometry import ClockOffset, OdometryHistory, OdometrySample
 from components.controller.pose_filter import DelayedPoseFilter, FilterParameters
 from components.controller.timed import TimedController, TimedParameters
 from interfaces.frames import Pose2D, RelativePose, relative_camera_pose
@@ -133,10 +133,70 @@ def test_the_loop_gives_the_law_the_odometrys_motion_and_ignores_a_driver_on_ano
     expected = truth[333][1].relative_to(truth[300][1])
     assert decision.new and decision.moved is not None
     assert math.hypot(decision.moved.x - expected.x, decision.moved.y - expected.y) < 1e-4
-    # A driver whose stamps are a second ahead of the camera's: its samples are not this frame's motion.
+    # A driver whose stamps are a second ahead of the camera's, seen for two poses only: which of its samples
+    # are this frame's motion is not known yet.
     other = ControlLoop(TimedController(TimedParameters(motion_delay_s=0.1)), LoopTiming())
     for stamp, pose, command in truth[:400:20]:
         other.on_odometry(pose, stamp * 1e-9, stamp + 1_000 * MS, command.v, command.omega)
     for ms, now in ((300, 0.30), (333, 0.34)):
         other.on_pose(PoseSample(pose_at[ms], True, ms * MS, now))
         assert other.tick(now).moved is None
+
+
+def _two_clocks(camera_behind_s: float, camera_rate: float, seed: int = 0) -> list[tuple[Pose2D, Pose2D]]:
+    """A loop fed as the nodes feed it: odometry at 50 Hz stamped on the driver's clock (1-3 ms to arrive),
+    poses at 30 Hz stamped on a camera clock `camera_behind_s` behind it and running at camera_rate (8-30 ms
+    to arrive); the motion the loop hands the law and the true motion between the two frames."""
+    rng = np.random.default_rng(seed)
+    truth = _drive(Pose2D(-2.0, 0.2, 0.0), lambda t: Command(0.3 * math.sin(2.0 * t), 0.8 * math.cos(1.3 * t)), 3.0)
+    loop = ControlLoop(TimedController(TimedParameters(motion_delay_s=0.1)), LoopTiming())
+    events = [(ms * 1e-3 + rng.uniform(0.001, 0.003), "odometry", ms) for ms in range(0, 3000, 20)]
+    events += [(ms * 1e-3 + rng.uniform(0.008, 0.030), "pose", ms) for ms in range(0, 3000, 33)]
+    pairs, previous = [], None
+    for arrived, kind, ms in sorted(events):
+        stamp, pose, command = truth[ms]
+        if kind == "odometry":
+            loop.on_odometry(pose, arrived, stamp, command.v, command.omega)
+            continue
+        camera_ns = int((ms * 1e-3 * camera_rate - camera_behind_s) * 1e9)
+        loop.on_pose(PoseSample(relative_camera_pose(pose, Pose2D(0.0, 0.0, 0.0)), True, camera_ns, arrived))
+        decision = loop.tick(arrived)
+        if previous is not None and ms >= 1000:
+            pairs.append((decision.moved, pose.relative_to(truth[previous][1])))
+        previous = ms
+    return pairs
+
+
+@pytest.mark.parametrize("behind_s", [0.0, 1.3, 39.0])
+def test_a_camera_clock_that_slipped_behind_the_drivers_is_read_on_the_drivers_clock(behind_s: float) -> None:
+    """The simulator's camera clock stands still while its renderer catches up (0.7-39 s over a suite run):
+    the odometry's motion between two frames is still the true one, to a few tenths of a millimetre."""
+    pairs = _two_clocks(behind_s, 1.0)
+    assert len(pairs) > 50 and all(moved is not None for moved, _ in pairs)
+    errors = [math.hypot(moved.x - true.x, moved.y - true.y) for moved, true in pairs]
+    heading = [abs(moved.yaw - true.yaw) for moved, true in pairs]
+    assert max(errors) < 1e-3 and max(heading) < math.radians(0.1)
+
+
+def test_a_camera_clock_at_another_rate_is_not_mistaken_for_an_offset() -> None:
+    """A simulation run at 2× real time: its frames' stretches are not the odometry's, whatever the offset."""
+    assert all(moved is None for moved, _ in _two_clocks(5.0, 2.0))
+
+
+def test_the_clock_offset_is_zero_on_one_clock_and_the_offset_beyond_it() -> None:
+    clock = ClockOffset()
+    assert clock.offset_ns() is None  # nothing seen yet
+    for k in range(60):
+        t = 10.0 + 0.01 * k
+        clock.odometry_arrived(int((t - 0.002) * 1e9), t)
+        if k % 3 == 0:
+            clock.pose_arrived(int((t - 0.012) * 1e9), t)
+    assert clock.offset_ns() == 0  # one clock: the pipeline's latency is not an offset
+    slipped = ClockOffset()
+    for k in range(60):
+        t = 10.0 + 0.01 * k
+        slipped.odometry_arrived(int((t - 0.002) * 1e9), t)
+        if k % 3 == 0:
+            slipped.pose_arrived(int((t - 0.012 - 2.0) * 1e9), t)
+    offset = slipped.offset_ns()
+    assert offset is not None and abs(offset - 2.0e9) < 5e6

@@ -26,8 +26,8 @@ clocked by the caller so they can be tested without middleware:
 - the law's pose filter predicts from one pose to the next with the robot's motion between their
   camera stamps as the wheel odometry measured it (odometry.py; the driver's samples are stamped on
   the same clock), and with the commands it sent when the odometry does not cover that stretch (no
-  driver, or its newest sample more than `ODOMETRY_CLOCK_TOLERANCE_S` from the pose's stamp: another
-  clock);
+  driver, or its newest sample more than `ODOMETRY_CLOCK_TOLERANCE_S` from the pose's stamp on the
+  odometry's clock, whose offset from the camera's `ClockOffset` estimates when they differ);
 - between poses the last command is held; it is re-sent at the node's tick so the
   motor driver's command timeout stays fed only while poses are fresh.
 
@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 from components.controller.base import STOP, Command, Controller, ControllerInputError
 from components.controller.kinematics import integrate_unicycle
-from components.controller.odometry import OdometryHistory, OdometrySample
+from components.controller.odometry import ClockOffset, OdometryHistory, OdometrySample
 from components.controller.search import Search, SearchParameters, SearchPhase
 from components.controller.view import ViewModel
 from interfaces.frames import Pose2D, RelativePose
@@ -118,6 +118,7 @@ class ControlLoop:
         self._odometry_s = -math.inf
         self._odometry_at_sighting: Pose2D | None = None
         self.odometry_history = OdometryHistory()
+        self.clock_offset = ClockOffset()
         self._reckoned = Pose2D(0.0, 0.0, 0.0)  # the loop's own dead reckoning of its commands
         self._reckoned_at_sighting = self._reckoned
         self._reckoned_s: float | None = None
@@ -133,18 +134,23 @@ class ControlLoop:
         self._odometry, self._odometry_s = pose, received_s
         if stamp_ns is not None:
             self.odometry_history.add(OdometrySample(stamp_ns, pose, v, omega))
+            self.clock_offset.odometry_arrived(stamp_ns, received_s)
 
     def _measured_motion(self, since_ns: int, until_ns: int) -> Pose2D | None:
+        """The odometry's motion between two camera stamps, read on the odometry's clock (odometry.py
+        ClockOffset: one clock on a robot; the simulator's camera clock stands still when it slips)."""
+        offset = self.clock_offset.offset_ns()
         newest = self.odometry_history.newest_ns
-        if newest is None or abs(newest - until_ns) > ODOMETRY_CLOCK_TOLERANCE_S * 1e9:
+        if offset is None or newest is None or abs(newest - (until_ns + offset)) > ODOMETRY_CLOCK_TOLERANCE_S * 1e9:
             return None
-        return self.odometry_history.motion_between(since_ns, until_ns)
+        return self.odometry_history.motion_between(since_ns + offset, until_ns + offset)
 
     def on_pose(self, sample: PoseSample) -> None:
         if self._latest is not None and sample.camera_stamp_ns < self._latest.camera_stamp_ns:
             return  # out of order: an older frame's pose never replaces a newer one
         self._latest = sample
         self._upstream_gone = None
+        self.clock_offset.pose_arrived(sample.camera_stamp_ns, sample.received_s)
 
     def on_upstream_gone(self, component: str) -> None:
         """A component the poses come from has ended (its liveliness token went): the newest pose is

@@ -7,21 +7,34 @@ the encoders say what it did.  `motion_between(a, b)` is the body's displacement
 (in the body frame at a), from the odometry samples around them: interpolated between two samples,
 extrapolated with the last sample's (v, ω) for at most `max_extrapolation_s` past the newest (a frame's
 pose can arrive before the encoder sample that covers its stamp), None when the samples do not cover it
-(the driver is or was silent in between, or its clock is not the camera's: the filter then predicts with the
-commands).  Stamps are the camera's and the driver's header stamps [ns], one clock on a robot (the
-host's) and in the simulator (its epoch plus simulation time, which runs at wall speed).
+(the driver is or was silent in between: the filter then predicts with the commands).  Stamps are the
+camera's and the driver's header stamps [ns], one clock on a robot whose camera and driver share a host.
+
+Two clocks otherwise (`ClockOffset`): the simulator's camera stamps are simulation time, which stands
+still while its renderer catches up (the "clock slip" of sim/device.py: 0.7–39 s over a run of the
+40-seed suite with two runs on two cores), while the driver stamps odometry on the host's clock; a
+camera and a driver on two hosts without a common clock are the same case.  The offset between the two
+is read from when their messages arrive here: the smallest (arrival − stamp) of each stream over the
+last `window_s` is its clock's offset plus its quickest transport, and the difference of the two is the
+offset between the clocks plus the camera pipeline's quickest latency (taken as `pipeline_latency_s`).
+Within `same_clock_s` of zero the clocks are taken to be one (offset 0: exact on a robot, where the
+difference is the pipeline's latency); beyond it, the estimate is used, uncertain by the pipeline's
+latency's spread (a few ms: a shift δ of a stretch changes its motion by Δv·δ, the change of speed
+within it).  Before this the controller fell back to the commands for the rest of a run whose clock had
+slipped 0.25 s, and after a search acted on a pose 186 mm off (suite seed 22).
 """
 
 from __future__ import annotations
 
 import bisect
+import collections
 import math
 from dataclasses import dataclass
 
 from interfaces import diff_drive
 from interfaces.frames import Pose2D, wrap_angle
 
-__all__ = ["OdometryHistory", "OdometrySample"]
+__all__ = ["ClockOffset", "OdometryHistory", "OdometrySample"]
 
 
 @dataclass(frozen=True)
@@ -104,3 +117,60 @@ class OdometryHistory:
         if any(b - a > self.max_silence_ns for a, b in zip(inside, inside[1:])):
             return None
         return end.relative_to(start)
+
+
+class ClockOffset:
+    """The odometry clock's offset from the camera clock, from when their messages arrive (module docstring).
+
+    `odometry_arrived` / `pose_arrived` with each message's stamp [ns] and its arrival on one local clock
+    [s]; `offset_ns()`: add it to a camera stamp for the odometry clock's stamp of the same moment, 0 when
+    the clocks agree within `same_clock_s`, None before both streams have been seen within `window_s` or
+    while the two clocks, apart, do not run at one rate.
+    """
+
+    def __init__(self, window_s: float = 0.5, same_clock_s: float = 0.25, pipeline_latency_s: float = 0.008) -> None:
+        if not (window_s > 0 and same_clock_s > 0 and pipeline_latency_s >= 0
+                and all(math.isfinite(v) for v in (window_s, same_clock_s, pipeline_latency_s))):
+            raise ValueError("clock offset: window_s, same_clock_s > 0, pipeline_latency_s ≥ 0, finite")
+        self.window_s, self.same_clock_s, self.pipeline_latency_s = window_s, same_clock_s, pipeline_latency_s
+        # A stream's stamps must advance at its arrivals' rate within this (the latency's jitter over the
+        # window: 30 ms in 0.4 s at p99 here is 7.5 %); a clock at 2× or one standing still is far beyond.
+        self.max_rate_error = 0.15
+        self._odometry: collections.deque[tuple[float, float]] = collections.deque()  # (arrival, arrival − stamp)
+        self._poses: collections.deque[tuple[float, float]] = collections.deque()
+
+    def odometry_arrived(self, stamp_ns: int, received_s: float) -> None:
+        self._add(self._odometry, stamp_ns, received_s)
+
+    def pose_arrived(self, camera_stamp_ns: int, received_s: float) -> None:
+        self._add(self._poses, camera_stamp_ns, received_s)
+
+    def _add(self, stream: collections.deque[tuple[float, float]], stamp_ns: int, received_s: float) -> None:
+        lag = received_s - stamp_ns * 1e-9
+        if not math.isfinite(lag):
+            return
+        stream.append((received_s, lag))
+        while stream and stream[0][0] < received_s - self.window_s:
+            stream.popleft()
+
+    def offset_ns(self, now_s: float | None = None) -> int | None:
+        newest = max((stream[-1][0] for stream in (self._odometry, self._poses) if stream), default=None)
+        if newest is None:
+            return None
+        since = (newest if now_s is None else now_s) - self.window_s
+        odometry = [lag for arrived, lag in self._odometry if arrived >= since]
+        poses = [lag for arrived, lag in self._poses if arrived >= since]
+        if not odometry or not poses:
+            return None
+        # (arrival − camera stamp) − (arrival − odometry stamp) = odometry clock − camera clock + latencies.
+        difference = min(poses) - min(odometry)
+        if abs(difference) <= self.same_clock_s:
+            return 0
+        # Another clock: used only if it runs at the camera's rate (a simulation run faster than real time,
+        # or a replay, does not: its stretches are not the odometry's), judged over most of the window.
+        for stream in (self._poses, self._odometry):
+            recent = [(arrived, lag) for arrived, lag in stream if arrived >= since]
+            span = recent[-1][0] - recent[0][0]
+            if span < 0.8 * self.window_s or abs(recent[-1][1] - recent[0][1]) > self.max_rate_error * span:
+                return None
+        return int(round((difference - self.pipeline_latency_s) * 1e9))
