@@ -167,7 +167,7 @@ def _two_clocks(camera_behind_s: float, camera_rate: float, seed: int = 0) -> li
     return pairs
 
 
-@pytest.mark.parametrize("behind_s", [0.0, 1.3, 39.0])
+@pytest.mark.parametrize("behind_s", [0.0, 0.08, 1.3, 39.0])
 def test_a_camera_clock_that_slipped_behind_the_drivers_is_read_on_the_drivers_clock(behind_s: float) -> None:
     """The simulator's camera clock stands still while its renderer catches up (0.7-39 s over a suite run):
     the odometry's motion between two frames is still the true one, to a few tenths of a millimetre."""

@@ -17,11 +17,14 @@ camera and a driver on two hosts without a common clock are the same case.  The 
 is read from when their messages arrive here: the smallest (arrival − stamp) of each stream over the
 last `window_s` is its clock's offset plus its quickest transport, and the difference of the two is the
 offset between the clocks plus the camera pipeline's quickest latency (taken as `pipeline_latency_s`).
-Within `same_clock_s` of zero the clocks are taken to be one (offset 0: exact on a robot, where the
-difference is the pipeline's latency); beyond it, the estimate is used, uncertain by the pipeline's
-latency's spread (a few ms: a shift δ of a stretch changes its motion by Δv·δ, the change of speed
-within it).  Before this the controller fell back to the commands for the rest of a run whose clock had
-slipped 0.25 s, and after a search acted on a pose 186 mm off (suite seed 22).
+Within `same_clock_s` (20 ms) of zero the clocks are taken to be one (offset 0: exact on a robot, where
+the difference is the pipeline's quickest latency, 6–12 ms here); beyond it, the estimate is used,
+uncertain by the spread of that latency (a few ms: a shift δ of a stretch changes its motion by Δv·δ,
+the change of speed within it).  Before this the controller read the odometry at the camera's stamps
+up to 0.25 s of difference and dropped it beyond: 81 ms of slip made the odometry's motion a frame late
+as the robot turned out of a reversal, and the filter rejected the true pose for two frames and acted
+on one 48 mm and 1.3° off (suite seed 17); after a search, with the odometry dropped, on one 186 mm off
+(seed 22).
 """
 
 from __future__ import annotations
@@ -128,7 +131,7 @@ class ClockOffset:
     while the two clocks, apart, do not run at one rate.
     """
 
-    def __init__(self, window_s: float = 0.5, same_clock_s: float = 0.25, pipeline_latency_s: float = 0.008) -> None:
+    def __init__(self, window_s: float = 0.5, same_clock_s: float = 0.02, pipeline_latency_s: float = 0.008) -> None:
         if not (window_s > 0 and same_clock_s > 0 and pipeline_latency_s >= 0
                 and all(math.isfinite(v) for v in (window_s, same_clock_s, pipeline_latency_s))):
             raise ValueError("clock offset: window_s, same_clock_s > 0, pipeline_latency_s ≥ 0, finite")
