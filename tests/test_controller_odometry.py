@@ -186,17 +186,37 @@ def test_a_camera_clock_at_another_rate_is_not_mistaken_for_an_offset() -> None:
 def test_the_clock_offset_is_zero_on_one_clock_and_the_offset_beyond_it() -> None:
     clock = ClockOffset()
     assert clock.offset_ns() is None  # nothing seen yet
-    for k in range(60):
+    for k in range(150):
         t = 10.0 + 0.01 * k
         clock.odometry_arrived(int((t - 0.002) * 1e9), t)
         if k % 3 == 0:
             clock.pose_arrived(int((t - 0.012) * 1e9), t)
     assert clock.offset_ns() == 0  # one clock: the pipeline's latency is not an offset
     slipped = ClockOffset()
-    for k in range(60):
+    for k in range(150):
         t = 10.0 + 0.01 * k
         slipped.odometry_arrived(int((t - 0.002) * 1e9), t)
         if k % 3 == 0:
             slipped.pose_arrived(int((t - 0.012 - 2.0) * 1e9), t)
     offset = slipped.offset_ns()
     assert offset is not None and abs(offset - 2.0e9) < 5e6
+
+
+def test_one_clock_under_load_stays_one_clock_and_a_clock_losing_time_is_not_used() -> None:
+    """A loaded pipeline (poses 20-45 ms late) on one clock: offset 0 throughout, no flipping to an estimate
+    (it once flipped at 20 ms and dropped the odometry for frames at a time). A camera clock that loses
+    10 % (a simulator slipping all the time) is another rate: its stretches are not the odometry's."""
+    rng = np.random.default_rng(4)
+    loaded, losing = ClockOffset(), ClockOffset()
+    offsets, losing_offsets = [], []
+    for k in range(600):
+        t = 5.0 + 0.01 * k
+        for clock in (loaded, losing):
+            clock.odometry_arrived(int((t - rng.uniform(0.001, 0.02)) * 1e9), t)
+        if k % 3 == 0:
+            loaded.pose_arrived(int((t - rng.uniform(0.020, 0.045)) * 1e9), t)
+            losing.pose_arrived(int((5.0 + 0.9 * (t - 5.0) - 0.3 - rng.uniform(0.008, 0.03)) * 1e9), t)
+            offsets.append(loaded.offset_ns())
+            losing_offsets.append(losing.offset_ns())
+    assert all(offset == 0 for offset in offsets[5:])
+    assert all(offset is None for offset in losing_offsets[120:])

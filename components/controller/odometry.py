@@ -17,14 +17,17 @@ camera and a driver on two hosts without a common clock are the same case.  The 
 is read from when their messages arrive here: the smallest (arrival − stamp) of each stream over the
 last `window_s` is its clock's offset plus its quickest transport, and the difference of the two is the
 offset between the clocks plus the camera pipeline's quickest latency (taken as `pipeline_latency_s`).
-Within `same_clock_s` (20 ms) of zero the clocks are taken to be one (offset 0: exact on a robot, where
-the difference is the pipeline's quickest latency, 6–12 ms here); beyond it, the estimate is used,
-uncertain by the spread of that latency (a few ms: a shift δ of a stretch changes its motion by Δv·δ,
-the change of speed within it).  Before this the controller read the odometry at the camera's stamps
-up to 0.25 s of difference and dropped it beyond: 81 ms of slip made the odometry's motion a frame late
-as the robot turned out of a reversal, and the filter rejected the true pose for two frames and acted
-on one 48 mm and 1.3° off (suite seed 17); after a search, with the odometry dropped, on one 186 mm off
-(seed 22).
+The clocks are one (offset 0: exact on a robot, where the difference is the pipeline's quickest latency,
+6–12 ms here) until the difference strays more than 30 ms from that latency, and one again once back
+within 15 ms (a fixed 20 ms limit flipped under load and dropped the odometry for frames at a time).
+Apart, the estimate is used, uncertain by the spread of that latency (a few ms: a shift δ of a stretch
+changes its motion by Δv·δ, the change of speed within it), once it has been seen for a second and
+only while it drifts by less than 5 % (a simulator that slips all the time, or runs faster than real
+time, is a clock at another rate: its stretches are not the odometry's).  Before this the controller
+read the odometry at the camera's stamps up to 0.25 s of difference and dropped it beyond: 81 ms of
+slip made the odometry's motion a frame late as the robot turned out of a reversal, and the filter
+rejected the true pose for two frames and acted on one 48 mm and 1.3° off (suite seed 17); after a
+search, with the odometry dropped, on one 186 mm off (seed 22).
 """
 
 from __future__ import annotations
@@ -126,27 +129,40 @@ class ClockOffset:
     """The odometry clock's offset from the camera clock, from when their messages arrive (module docstring).
 
     `odometry_arrived` / `pose_arrived` with each message's stamp [ns] and its arrival on one local clock
-    [s]; `offset_ns()`: add it to a camera stamp for the odometry clock's stamp of the same moment, 0 when
-    the clocks agree within `same_clock_s`, None before both streams have been seen within `window_s` or
-    while the two clocks, apart, do not run at one rate.
+    [s]; `offset_ns()`: add it to a camera stamp for the odometry clock's stamp of the same moment; 0 while
+    the clocks agree (hysteresis: apart once they differ by more than `apart_s` beyond the pipeline's
+    latency, one again below `together_s`); None before both streams have been seen within `window_s`, and
+    while apart if the offset has not been seen for `rate_span_s` yet or changed by more than
+    `max_drift` of that span in it (two clocks at two rates: a simulation run faster than real time, or
+    a replay; a slip moves the offset in steps).
     """
 
-    def __init__(self, window_s: float = 0.5, same_clock_s: float = 0.02, pipeline_latency_s: float = 0.008) -> None:
-        if not (window_s > 0 and same_clock_s > 0 and pipeline_latency_s >= 0
-                and all(math.isfinite(v) for v in (window_s, same_clock_s, pipeline_latency_s))):
-            raise ValueError("clock offset: window_s, same_clock_s > 0, pipeline_latency_s ≥ 0, finite")
-        self.window_s, self.same_clock_s, self.pipeline_latency_s = window_s, same_clock_s, pipeline_latency_s
-        # A stream's stamps must advance at its arrivals' rate within this (the latency's jitter over the
-        # window: 30 ms in 0.4 s at p99 here is 7.5 %); a clock at 2× or one standing still is far beyond.
-        self.max_rate_error = 0.15
+    def __init__(self, window_s: float = 0.5, apart_s: float = 0.03, together_s: float = 0.015,
+                 pipeline_latency_s: float = 0.008, rate_span_s: float = 1.0, max_drift: float = 0.05) -> None:
+        values = (window_s, apart_s, together_s, pipeline_latency_s, rate_span_s, max_drift)
+        if not (all(math.isfinite(v) and v >= 0 for v in values) and window_s > 0 and rate_span_s > 0
+                and 0 < together_s < apart_s):
+            raise ValueError("clock offset: window_s, rate_span_s > 0, 0 < together_s < apart_s, the rest ≥ 0, finite")
+        self.window_s, self.apart_s, self.together_s = window_s, apart_s, together_s
+        self.pipeline_latency_s, self.rate_span_s, self.max_drift = pipeline_latency_s, rate_span_s, max_drift
         self._odometry: collections.deque[tuple[float, float]] = collections.deque()  # (arrival, arrival − stamp)
         self._poses: collections.deque[tuple[float, float]] = collections.deque()
+        self._differences: collections.deque[tuple[float, float]] = collections.deque()  # (arrival, difference)
+        self.apart = False
 
     def odometry_arrived(self, stamp_ns: int, received_s: float) -> None:
         self._add(self._odometry, stamp_ns, received_s)
 
     def pose_arrived(self, camera_stamp_ns: int, received_s: float) -> None:
         self._add(self._poses, camera_stamp_ns, received_s)
+        difference = self._difference()
+        if difference is None:
+            return
+        self._differences.append((received_s, difference))
+        while self._differences and self._differences[0][0] < received_s - 2.0 * self.rate_span_s:
+            self._differences.popleft()
+        beyond = abs(difference - self.pipeline_latency_s)
+        self.apart = beyond > (self.together_s if self.apart else self.apart_s)
 
     def _add(self, stream: collections.deque[tuple[float, float]], stamp_ns: int, received_s: float) -> None:
         lag = received_s - stamp_ns * 1e-9
@@ -156,24 +172,26 @@ class ClockOffset:
         while stream and stream[0][0] < received_s - self.window_s:
             stream.popleft()
 
-    def offset_ns(self, now_s: float | None = None) -> int | None:
-        newest = max((stream[-1][0] for stream in (self._odometry, self._poses) if stream), default=None)
-        if newest is None:
+    def _difference(self) -> float | None:
+        """(arrival − camera stamp) − (arrival − odometry stamp), each its smallest over the window: the
+        odometry clock minus the camera clock, plus the camera pipeline's quickest latency."""
+        if not self._odometry or not self._poses:
             return None
-        since = (newest if now_s is None else now_s) - self.window_s
-        odometry = [lag for arrived, lag in self._odometry if arrived >= since]
-        poses = [lag for arrived, lag in self._poses if arrived >= since]
-        if not odometry or not poses:
+        newest = max(self._odometry[-1][0], self._poses[-1][0])
+        if min(self._odometry[-1][0], self._poses[-1][0]) < newest - self.window_s:
+            return None  # one of them has been silent for a window
+        return min(lag for _, lag in self._poses) - min(lag for _, lag in self._odometry)
+
+    def offset_ns(self) -> int | None:
+        difference = self._difference()
+        if difference is None:
             return None
-        # (arrival − camera stamp) − (arrival − odometry stamp) = odometry clock − camera clock + latencies.
-        difference = min(poses) - min(odometry)
-        if abs(difference) <= self.same_clock_s:
+        if not self.apart:
             return 0
-        # Another clock: used only if it runs at the camera's rate (a simulation run faster than real time,
-        # or a replay, does not: its stretches are not the odometry's), judged over most of the window.
-        for stream in (self._poses, self._odometry):
-            recent = [(arrived, lag) for arrived, lag in stream if arrived >= since]
-            span = recent[-1][0] - recent[0][0]
-            if span < 0.8 * self.window_s or abs(recent[-1][1] - recent[0][1]) > self.max_rate_error * span:
-                return None
+        newest = self._differences[-1][0] if self._differences else None
+        earlier = next(((t, d) for t, d in self._differences if newest is not None and t >= newest - self.rate_span_s), None)
+        if newest is None or earlier is None or newest - earlier[0] < 0.8 * self.rate_span_s:
+            return None  # apart, and not yet seen for long enough to tell an offset from another rate
+        if abs(self._differences[-1][1] - earlier[1]) > self.max_drift * (newest - earlier[0]):
+            return None
         return int(round((difference - self.pipeline_latency_s) * 1e9))
