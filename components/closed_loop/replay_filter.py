@@ -34,7 +34,6 @@ from components.closed_loop.replay_cores import (
     replay_law,
 )
 from components.closed_loop.scoring import RunScore
-from components.controller.config import ControllerConfig
 from interfaces import messages as m
 from interfaces.frames import RelativePose
 
@@ -62,7 +61,8 @@ def parse_setting(text: str) -> tuple[str, float | int | bool]:
     return name.strip(), number
 
 
-def _with_filter(config: ControllerConfig, settings: dict[str, Any]) -> ControllerConfig:
+def _with_filter(config: Any, settings: dict[str, Any]) -> Any:
+    """The controller's config (replay_cores.law_from_attachments reads it) with its law's filter table changed."""
     if not settings:
         return config
     section = "timed" if config.law == "timed" else "practical" if config.law == "practical" else None
