@@ -134,7 +134,9 @@ def test_the_final_rotation_never_overshoots() -> None:
 def test_the_rest_to_rest_step_never_overshoots(error: float, rate_max: float, decel: float, horizon: float) -> None:
     rate = rest_to_rest_rate(error, rate_max, decel, horizon)
     assert abs(rate) <= rate_max
-    assert abs(rate) * horizon <= abs(error) * (1 + 1e-12)
+    # Held for the horizon, it covers at most the error (compared as a rate: error·(1/horizon) for a subnormal
+    # error would round the product up by an ulp).
+    assert abs(rate) <= abs(error) / horizon * (1 + 1e-12)
     assert rate == 0.0 or math.copysign(1.0, rate) == math.copysign(1.0, error)
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -73,8 +74,8 @@ def _with_filter(config: Any, settings: dict[str, Any]) -> Any:
     return msgspec.structs.replace(config, **{section: table})
 
 
-def _scored(truth: list[m.GroundTruth], acted: list[m.RelativePoseEstimate] = (),
-            estimated: list[m.RelativePoseEstimate] = ()) -> dict[str, Any]:
+def _scored(truth: Sequence[m.GroundTruth], acted: Sequence[m.RelativePoseEstimate] = (),
+            estimated: Sequence[m.RelativePoseEstimate] = ()) -> dict[str, Any]:
     """RunScore's summary, fed as the scorer node is: each pose after the truth of its frame and before later
     frames' (whether the object stood still is judged from the truth up to the pose's frame)."""
     score = RunScore()

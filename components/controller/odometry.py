@@ -188,10 +188,9 @@ class ClockOffset:
             return None
         if not self.apart:
             return 0
-        newest = self._differences[-1][0] if self._differences else None
-        earlier = next(((t, d) for t, d in self._differences if newest is not None and t >= newest - self.rate_span_s), None)
-        if newest is None or earlier is None or newest - earlier[0] < 0.8 * self.rate_span_s:
-            return None  # apart, and not yet seen for long enough to tell an offset from another rate
-        if abs(self._differences[-1][1] - earlier[1]) > self.max_drift * (newest - earlier[0]):
-            return None
+        newest_s, newest = self._differences[-1]  # apart: set by pose_arrived, which recorded a difference
+        earlier_s, earlier = next((t, d) for t, d in self._differences if t >= newest_s - self.rate_span_s)
+        span = newest_s - earlier_s
+        if span < 0.8 * self.rate_span_s or abs(newest - earlier) > self.max_drift * span:
+            return None  # not yet seen long enough to tell an offset from another rate, or another rate
         return int(round((difference - self.pipeline_latency_s) * 1e9))

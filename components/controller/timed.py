@@ -295,7 +295,7 @@ def object_bearing(pose: RelativePose, object_distance: float) -> float:
 def rest_to_rest_rate(error: float, rate_max: float, decel: float, horizon_s: float) -> float:
     """The rate that closes `error` as fast as the limits allow and never overshoots it: at most
     rate_max, the braking curve √(2·decel·|error|), and |error|/horizon_s, horizon_s being the longest
-    the command may act before a later one takes over (TimedController._horizon_s)."""
+    the command may act before a later one takes over (TimedController._turn_horizon_s, _drive_horizon_s)."""
     magnitude = min(rate_max, math.sqrt(2.0 * decel * abs(error)), abs(error) / horizon_s)
     return math.copysign(magnitude, error)
 
@@ -422,13 +422,13 @@ class TimedController:
         p = self.params
         return min(p.k_heading, p.heading_delay_margin / (p.motion_delay_s + dt))
 
-    def _horizon_s(self, dt: float) -> float:
+    def _turn_horizon_s(self, dt: float) -> float:
         """The longest a turn sent now may act before the next one takes over (settle_margin_s)."""
         return max(dt + self.params.settle_margin_s, 2.0 * dt)
 
     def _drive_horizon_s(self, dt: float) -> float:
         """The same for a drive, at least settle_periods (drive_settle_periods) periods."""
-        return max(self._horizon_s(dt), self.params.drive_settle_periods * dt)
+        return max(self._turn_horizon_s(dt), self.params.drive_settle_periods * dt)
 
     # --- the law -------------------------------------------------------------------------
 
@@ -471,7 +471,7 @@ class TimedController:
                 wanted = to_object + math.copysign(0.5 * p.view_half_angle, robot.y)
                 error = wrap_angle(wanted - robot.yaw)
                 omega = rest_to_rest_rate(error, min(p.omega_max, k_heading * abs(error)),
-                                          p.braking_fraction * p.alpha_max, self._horizon_s(dt))  # fmt: skip
+                                          p.braking_fraction * p.alpha_max, self._turn_horizon_s(dt))  # fmt: skip
                 return self._enter(TimedPhase.REAPPROACH, Command(-speed, omega))
         beside = abs(pose.t_y) > t.zero_xy and abs(pose.t_x) * math.tan(p.aim_max) < abs(pose.t_y)
         if closing_in and beside and position <= t.goal_xy:
@@ -509,7 +509,7 @@ class TimedController:
             speed = math.copysign(min(abs(speed), p.pursuit_margin * k_effective * abs(distance)), speed)
         speed *= max(0.0, math.cos(heading_error)) ** 2
         omega = rest_to_rest_rate(heading_error, min(p.omega_max, k_heading * abs(heading_error)),
-                                  p.braking_fraction * p.alpha_max, self._horizon_s(dt))  # fmt: skip
+                                  p.braking_fraction * p.alpha_max, self._turn_horizon_s(dt))  # fmt: skip
         return self._enter(TimedPhase.CLOSING_IN if closing_in else TimedPhase.APPROACHING, Command(speed, omega))
 
     def _settle(self, dt: float) -> Command:
@@ -586,14 +586,14 @@ class TimedController:
                 self._reapproach_left_m = self._reapproach_distance(abs(pose.t_y))
                 return self._enter(TimedPhase.REAPPROACH, STOP)
         self._driving_straight = False
-        omega = rest_to_rest_rate(aim, p.omega_max, p.braking_fraction * p.alpha_max, self._horizon_s(dt))
+        omega = rest_to_rest_rate(aim, p.omega_max, p.braking_fraction * p.alpha_max, self._turn_horizon_s(dt))
         return self._enter(TimedPhase.CLOSING_IN, Command(0.0, omega))
 
     def _final_rotation(self, pose: RelativePose, dt: float) -> Command:
         """On the spot onto the goal's heading, rest to rest."""
         p = self.params
         decel = p.braking_fraction * p.alpha_max
-        omega = rest_to_rest_rate(-wrap_angle(pose.theta), p.omega_max, decel, self._horizon_s(dt))
+        omega = rest_to_rest_rate(-wrap_angle(pose.theta), p.omega_max, decel, self._turn_horizon_s(dt))
         return self._enter(TimedPhase.FINAL_ROTATION, Command(0.0, omega))
 
     def _reapproach_distance(self, miss: float) -> float:
@@ -665,7 +665,7 @@ class TimedController:
         heading_error = wrap_angle(heading_wanted - robot.yaw)
         k_heading = self._heading_gain(dt)
         omega = rest_to_rest_rate(heading_error, min(p.omega_max, k_heading * abs(heading_error)),
-                                  p.braking_fraction * p.alpha_max, self._horizon_s(dt))  # fmt: skip
+                                  p.braking_fraction * p.alpha_max, self._turn_horizon_s(dt))  # fmt: skip
         return Command(-p.backoff_speed * max(0.0, math.cos(heading_error)) ** 2, omega)
 
     def _enter(self, phase: TimedPhase, command: Command) -> Command:
