@@ -21,6 +21,7 @@ from components.controller.parking_bench import (
     SHIPPED_STARTS,
     BenchConditions,
     make_law,
+    pushed_starts,
     random_starts,
     simulate_parking,
 )
@@ -60,6 +61,32 @@ def test_over_a_spread_of_starts_p90_is_within_twice_the_floor_and_all_park_in_v
         assert run["park_s"] is not None and run["worst_object_bearing_deg"] < CAMERA_HALF_FOV_DEG
         ratios.append(run["park_s"] / turn_drive_turn(start, GOAL, OUR_LIMITS).total_s)
     assert np.percentile(ratios, 90) <= 2.0
+
+
+def test_a_pushed_start_is_the_old_goal_seen_from_the_goal_of_the_moved_object() -> None:
+    for start in pushed_starts(30, seed=3).values():
+        # The new goal in the old goal's frame (where the parked robot stands): the inverse of the start.
+        c, s = math.cos(start.yaw), math.sin(start.yaw)
+        goal_x, goal_y, goal_yaw = -(c * start.x + s * start.y), s * start.x - c * start.y, -start.yaw
+        # The object's centre is 1.5 m ahead of its goal: it moved 5-50 cm from (1.5, 0), turned at most 25°.
+        centre = (goal_x + 1.5 * math.cos(goal_yaw), goal_y + 1.5 * math.sin(goal_yaw))
+        assert 0.05 <= math.hypot(centre[0] - 1.5, centre[1]) <= 0.5 + 1e-9
+        assert abs(math.degrees(goal_yaw)) <= 25.0 + 1e-9
+
+
+@pytest.mark.parametrize("rate_hz, delay_periods", [(10.0, 1), (30.0, 2)])
+def test_after_a_push_it_parks_again_in_view_at_p50_within_twice_the_floor(rate_hz: float, delay_periods: int) -> None:
+    # Corrections after a push are where the view costs most (backing off for room): the suite's slowest.
+    conditions = BenchConditions(rate_hz=rate_hz, delay_periods=delay_periods, duration_s=30.0)
+    ratios = []
+    for seed, start in enumerate(pushed_starts(16, seed=5).values()):
+        run = _park("timed", start, seed, conditions)
+        assert run["park_s"] is not None and run["final_xy_mm"] < 10.0 and run["final_heading_deg"] < 0.5
+        assert run["worst_object_bearing_deg"] < CAMERA_HALF_FOV_DEG
+        ratios.append(run["park_s"] / turn_drive_turn(start, GOAL, OUR_LIMITS).total_s)
+    # (200 such starts at 10 Hz, `objservo bench parking --rate 10 --delay 1 --laws timed --starts 0 --pushes 200
+    # --seed 7`: p50 / p90 1.71 / 2.03; 16 spread wider)
+    assert np.percentile(ratios, 50) <= 2.0 and np.percentile(ratios, 90) <= 3.0
 
 
 def test_more_accurate_than_park_kuipers_and_faster_than_nav2s_docking() -> None:

@@ -100,6 +100,8 @@ def _run_node(args: argparse.Namespace) -> int:
 def _configure_bench_parking(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
     parser.add_argument("--starts", type=int, default=40, help="random starts in the spread (default 40)")
+    parser.add_argument("--pushes", type=int, default=40,
+                        help="starts of a parked robot whose object was pushed (default 40)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the starts and the noise (default 0)")
     parser.add_argument("--rate", type=float, default=30.0, help="control rate [Hz] (default 30)")
     parser.add_argument("--delay", type=int, default=2, help="camera-to-wheel delay [periods] (default 2)")
@@ -122,17 +124,20 @@ def _run_bench_parking(args: argparse.Namespace) -> int:
 
     laws = tuple(args.laws.split(",")) if args.laws else LAWS
     unknown = set(laws) - set(LAWS)
-    if unknown or not (args.rate > 0 and args.delay >= 0 and args.starts >= 0):
-        raise SystemExit(f"bench parking: laws from {LAWS}, rate > 0, delay ≥ 0, starts ≥ 0 (unknown: {unknown})")
+    if unknown or not (args.rate > 0 and args.delay >= 0 and args.starts >= 0 and args.pushes >= 0):
+        raise SystemExit(f"bench parking: laws from {LAWS}, rate > 0, delay ≥ 0, starts and pushes ≥ 0 "
+                         f"(unknown: {unknown})")
     conditions = BenchConditions(rate_hz=args.rate, delay_periods=args.delay)
-    results = run_bench(laws, args.starts, conditions, args.seed)
+    results = run_bench(laws, args.starts, conditions, args.seed, pushed_count=args.pushes)
     if args.out:
         write_figures(results, args.out, conditions)
-    settings = {"rate_hz": args.rate, "delay_periods": args.delay, "starts": args.starts, "seed": args.seed}
+    settings = {"rate_hz": args.rate, "delay_periods": args.delay, "starts": args.starts, "pushes": args.pushes,
+                "seed": args.seed}
     if args.json:
         print(json.dumps({"settings": settings, "summary": {group: summarise(results, prefix)
                                                            for group, prefix in (("shipped", "start_"),
                                                                                  ("random", "random"),
+                                                                                 ("pushed", "pushed"),
                                                                                  ("paper_cases", "paper_case"))},
                           "runs": [r.row() for r in results]}, indent=2))
     else:

@@ -44,6 +44,7 @@ __all__ = [
     "ParkingResult",
     "make_law",
     "markdown_report",
+    "pushed_starts",
     "random_starts",
     "run_bench",
     "simulate_parking",
@@ -89,6 +90,23 @@ def random_starts(count: int, seed: int = 0) -> dict[str, Pose2D]:
         x, y = -distance * math.cos(bearing), distance * math.sin(bearing)
         to_object = math.atan2(-y, OBJECT_DISTANCE_M - x)
         starts[f"random{k:02d}"] = Pose2D(x, y, to_object + math.radians(rng.uniform(-30.0, 30.0)))
+    return starts
+
+
+def pushed_starts(count: int, seed: int = 0, max_shift_m: float = 0.5, max_turn_deg: float = 25.0) -> dict[str, Pose2D]:
+    """Starts in the goal frame of a robot that was parked when the object was pushed: the object's centre
+    (`OBJECT_DISTANCE_M` ahead of the old goal) moved 0.05–`max_shift_m` in any direction and the object turned
+    up to ±`max_turn_deg` about it, the goal moving with it (the sim suite's pushes, sim/generate.py).  Most of
+    the suite's time beyond twice the floor is spent in these corrections (backing off for room, re-aiming)."""
+    rng = np.random.default_rng(seed)
+    starts = {}
+    for k in range(count):
+        shift, direction = rng.uniform(0.05, max_shift_m), rng.uniform(0.0, 2.0 * math.pi)
+        turn = math.radians(rng.uniform(-max_turn_deg, max_turn_deg))
+        centre_x, centre_y = OBJECT_DISTANCE_M + shift * math.cos(direction), shift * math.sin(direction)
+        new_goal = Pose2D(centre_x - OBJECT_DISTANCE_M * math.cos(turn), centre_y - OBJECT_DISTANCE_M * math.sin(turn),
+                          turn)
+        starts[f"pushed{k:02d}"] = GOAL.relative_to(new_goal)
     return starts
 
 
@@ -254,10 +272,13 @@ def run_bench(
     conditions: BenchConditions = BenchConditions(),
     seed: int = 0,
     include_paper_cases: bool = True,
+    pushed_count: int = 0,
 ) -> list[ParkingResult]:
-    """Every law on the shipped starts, the paper's cases (no camera: no view constraint) and the spread."""
+    """Every law on the shipped starts, the paper's cases (no camera: no view constraint), the spread and the
+    pushed starts."""
     runs: list[tuple[str, Pose2D, Pose2D, bool]] = [(name, start, GOAL, True) for name, start in SHIPPED_STARTS.items()]
     runs += [(name, start, GOAL, True) for name, start in random_starts(random_count, seed).items()]
+    runs += [(name, start, GOAL, True) for name, start in pushed_starts(pushed_count, seed).items()]
     if include_paper_cases:
         runs += [(name, start, goal, False) for name, (start, goal) in _paper_case_starts().items()]
     results = []
@@ -324,7 +345,8 @@ def markdown_report(results: Sequence[ParkingResult]) -> str:
             else:
                 cells.append(f"{r.park_s:.1f} ({r.ratio:.2f})")
         lines.append(f"| {start} | {by_key[(laws[0], start)].reference_s:.1f} | " + " | ".join(cells) + " |")
-    for group, prefix in (("shipped starts", "start_"), ("random spread", "random"), ("paper cases", "paper_case")):
+    for group, prefix in (("shipped starts", "start_"), ("random spread", "random"), ("pushed", "pushed"),
+                          ("paper cases", "paper_case")):
         table = summarise(results, prefix)
         if not any(row["runs"] for row in table.values()):
             continue

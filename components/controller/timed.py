@@ -32,7 +32,7 @@ towards the object, y to the left, heading φ; the goal at the origin):
    field-of-view bound follow its edge (Bhattacharya, Murrieta-Cid & Hutchinson,
    IEEE T-RO 2007); the clamp does that.
 3. Speed for time: v = v_max, cut by the braking curve √(2·b·a_max·d) on the
-   distance d to the goal, by d/horizon (four periods for a drive; for a turn the period plus
+   distance d to the goal, by d/horizon (for a turn the period plus
    `settle_margin_s`, at least two periods) so the last steps never overshoot with
    the loop's delay, by cos²(heading error) so it turns before it drives, and, closing
    in, by `pursuit_margin`·k·d so the pursued point's bearing (turning at v·sin e/d)
@@ -171,10 +171,14 @@ class TimedParameters:
     # the error per 0.1 s, a 0.4 s time constant where 0.2 s is as safe (suite seed 2: 1.7 s of final
     # rotation for 12°).
     settle_margin_s: float = 0.1
-    # A drive keeps at least four periods: with 0.2 s at 10 Hz the robot ran 10 mm past the goal (suite seed 2,
-    # twice in one run: final rotation → in Γ → final rotation), the wheels' acceleration limit lagging a
-    # braking from 0.3 m/s by more than the modelled delay; a turn on the spot asks little of the wheels.
-    drive_settle_periods: float = 4.0
+    # A drive's horizon is at least this many periods.  At four, a 10 Hz drive-in crept its last 16 cm at
+    # 2.5 s⁻¹ (the five runs of 40 beyond 2× turn–drive–turn in the suite at 648f5b6 were all 10 Hz;
+    # `objservo bench parking --rate 10 --delay 1 --laws timed --starts 0 --pushes 200 --seed 7`: ratio
+    # p50 / p90 1.83 / 2.19 at four, 1.71 / 2.03 at two).  Four had come from a 10 Hz run that
+    # ran 10 mm past the goal with two, before the control loop read the odometry on its own clock (the
+    # camera's clock then slipped under it: ClockOffset).  Raise it for a drive that brakes later than
+    # motion_delay_s says.
+    drive_settle_periods: float = 2.0
     k_heading: float = 4.0
     heading_delay_margin: float = 0.5
     pursuit_margin: float = 0.5
