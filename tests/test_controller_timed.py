@@ -167,6 +167,24 @@ def test_the_rest_to_rest_step_never_overshoots(error: float, rate_max: float, d
     assert rate == 0.0 or math.copysign(1.0, rate) == math.copysign(1.0, error)
 
 
+@pytest.mark.parametrize("rate_hz, delay_periods, median_ratio", [(10.0, 1, 1.35), (30.0, 2, 1.15)])
+def test_the_last_stretch_drives_in_steering_instead_of_stopping_to_re_aim(rate_hz: float, delay_periods: int,
+                                                                          median_ratio: float) -> None:
+    # 0.38 m behind the goal, 2 cm aside, heading 5.6° off: one aim on the spot, then in, steering on the way.
+    # Stopping to re-aim whenever the sideways miss exceeded 1.5 mm (the filtered pose's noise), the median of
+    # ten noise seeds was 1.45× the floor at 10 Hz and 1.25× at 30 Hz.
+    start = Pose2D(-0.38, 0.021, math.radians(5.6))
+    conditions = BenchConditions(rate_hz=rate_hz, delay_periods=delay_periods, duration_s=12.0)
+    floor = turn_drive_turn(start, GOAL, OUR_LIMITS).total_s
+    ratios = []
+    for seed in range(10):
+        run = _park("timed", start, seed, conditions)
+        assert run["park_s"] is not None and run["final_xy_mm"] < 10.0 and run["final_heading_deg"] < 0.5, run
+        assert run["v_sign_changes"] == 0  # never past the goal and back
+        ratios.append(run["park_s"] / floor)
+    assert np.median(ratios) <= median_ratio, ratios
+
+
 @pytest.mark.parametrize("rate_hz", [10.0, 30.0])
 @pytest.mark.parametrize(("start", "name"), [(Pose2D(0.0, 0.0, math.radians(12.0)), "a 12° final rotation"),
                                              (Pose2D(-0.16, 0.0, 0.0), "the last 16 cm straight in")])

@@ -40,7 +40,8 @@ towards the object, y to the left, heading φ; the goal at the origin):
    way, k = min(k_heading, heading_delay_margin/(motion_delay_s + dt)).  Backwards
    when the goal is behind the camera (the robot is past it).
 4. Terminal branches: in the last `steer_min_distance` (0.45 m) the robot aims on the spot
-   while the sideways miss is more than half the zero threshold, then drives straight
+   while the sideways miss is more than half the zero threshold and the goal's bearing more than
+   `steer_bearing_tolerance` (2°), then drives straight, steering onto the point
    (turn–drive–turn in the small: pursuing the goal point from close in arrives at twice its
    bearing, which the view cannot allow from 0.3 m behind and 0.1 m aside, and the law
    re-approached twice, 8.8 s in `objservo bench parking`'s loop, 3.5 s this way); a miss within
@@ -185,6 +186,13 @@ class TimedParameters:
     carrot_fraction: float = 0.5
     carrot_min: float = 0.35
     steer_min_distance: float = 0.45
+    # In the last stretch the robot drives straight at the goal once the goal point's bearing is within this
+    # (or its sideways miss within half the zero threshold), and aims on the spot again beyond twice it:
+    # driving, it steers onto the point, which costs at most twice the bearing in the final rotation.  With
+    # the miss alone (1.5 mm, the filtered pose's noise) it stopped to re-aim again and again: from 0.38 m
+    # behind and 2 cm aside the median of ten runs took 1.45× turn–drive–turn at 10 Hz, 1.25× at 30 Hz
+    # (tests/test_controller_timed.py; now 1.25× and 1.05×).
+    steer_bearing_tolerance: float = math.radians(2.0)
     # Closer than this a pursuit cannot keep up (its bearing turns at v·sin e/d): an aim that would lose the
     # view is replaced by a re-approach; farther, by the pursuit (which turns while it drives).
     pursuit_min_distance: float = 0.05
@@ -255,9 +263,11 @@ class TimedParameters:
         if self.view_half_angle >= math.pi / 2:
             raise ValueError("view_half_angle must be below 90°")
         if not (0.0 <= self.motion_delay_s <= 2.0 and self.steer_min_distance >= 0 and self.pursuit_min_distance >= 0
+                and 0.0 <= self.steer_bearing_tolerance < math.pi / 4
                 and self.restart_factor >= 1.0
                 and 0.0 <= self.restart_dwell_s < math.inf and 0.0 <= self.settling_s < math.inf):
             raise ValueError("motion_delay_s in [0, 2] s, steer_min_distance and pursuit_min_distance ≥ 0, "
+                             "steer_bearing_tolerance in [0, 45°), "
                              "restart_factor ≥ 1, restart_dwell_s and settling_s ≥ 0 and finite")
         if self.noise_xy < 0 or self.noise_theta < 0:
             raise ValueError("noise levels must be ≥ 0")
@@ -567,10 +577,11 @@ class TimedController:
         p, t = self.params, self.params.thresholds
         if not closing_in:
             return None
-        aligned = abs(pose.t_y) <= (t.zero_xy if self._phase is TimedPhase.CLOSING_IN and self._driving_straight
-                                    else 0.5 * t.zero_xy)
+        straight = self._phase is TimedPhase.CLOSING_IN and self._driving_straight
         bearing = math.atan2(-pose.t_y, pose.t_x)
         aim = bearing if pose.t_x >= 0.0 else wrap_angle(bearing - math.pi)
+        aligned = (abs(pose.t_y) <= (t.zero_xy if straight else 0.5 * t.zero_xy)
+                   or abs(aim) <= (2.0 if straight else 1.0) * p.steer_bearing_tolerance)
         if aligned:
             self._driving_straight = True
             return aim
