@@ -63,6 +63,15 @@ def test_over_a_spread_of_starts_p90_is_within_twice_the_floor_and_all_park_in_v
     assert np.percentile(ratios, 90) <= 2.0
 
 
+def test_at_ten_hertz_with_a_quarter_second_of_delay_every_start_of_the_spread_parks_in_view() -> None:
+    # random31 (from the side, the object at the view's edge) once drove in at 37° off the goal's heading: its
+    # bearing to the goal point was within the steering tolerance, the heading it would arrive with was not.
+    conditions = BenchConditions(rate_hz=10.0, delay_periods=2, duration_s=40.0)
+    for seed, start in enumerate(random_starts(40).values()):
+        run = _park("timed", start, seed, conditions)
+        assert run["park_s"] is not None and run["worst_object_bearing_deg"] < CAMERA_HALF_FOV_DEG, (seed, run)
+
+
 def test_a_pushed_start_is_the_old_goal_seen_from_the_goal_of_the_moved_object() -> None:
     for start in pushed_starts(30, seed=3).values():
         # The new goal in the old goal's frame (where the parked robot stands): the inverse of the start.

@@ -580,8 +580,11 @@ class TimedController:
         straight = self._phase is TimedPhase.CLOSING_IN and self._driving_straight
         bearing = math.atan2(-pose.t_y, pose.t_x)
         aim = bearing if pose.t_x >= 0.0 else wrap_angle(bearing - math.pi)
-        aligned = (abs(pose.t_y) <= (t.zero_xy if straight else 0.5 * t.zero_xy)
-                   or abs(aim) <= (2.0 if straight else 1.0) * p.steer_bearing_tolerance)
+        aligned = abs(pose.t_y) <= (t.zero_xy if straight else 0.5 * t.zero_xy)
+        if not aligned and abs(aim) <= (2.0 if straight else 1.0) * p.steer_bearing_tolerance:
+            # Near enough on the point to steer onto it on the way, if the heading it arrives with keeps the
+            # object in view (bench parking at 10 Hz: a start from the side drove in at 37° and lost it).
+            aligned = not p.view or abs(wrap_angle(robot.yaw + aim)) <= p.view_half_angle + p.aim_view_slack
         if aligned:
             self._driving_straight = True
             return aim
