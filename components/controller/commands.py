@@ -115,6 +115,7 @@ def _run_bench_parking(args: argparse.Namespace) -> int:
 
     from components.controller.parking_bench import (
         LAWS,
+        START_GROUPS,
         BenchConditions,
         markdown_report,
         run_bench,
@@ -135,10 +136,7 @@ def _run_bench_parking(args: argparse.Namespace) -> int:
                 "seed": args.seed}
     if args.json:
         print(json.dumps({"settings": settings, "summary": {group: summarise(results, prefix)
-                                                           for group, prefix in (("shipped", "start_"),
-                                                                                 ("random", "random"),
-                                                                                 ("pushed", "pushed"),
-                                                                                 ("paper_cases", "paper_case"))},
+                                                           for group, _, prefix in START_GROUPS},
                           "runs": [r.row() for r in results]}, indent=2))
     else:
         print(markdown_report(results))

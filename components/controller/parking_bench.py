@@ -41,6 +41,7 @@ __all__ = [
     "BenchConditions",
     "LAWS",
     "SHIPPED_STARTS",
+    "START_GROUPS",
     "ParkingResult",
     "make_law",
     "markdown_report",
@@ -108,6 +109,15 @@ def pushed_starts(count: int, seed: int = 0, max_shift_m: float = 0.5, max_turn_
                           turn)
         starts[f"pushed{k:02d}"] = GOAL.relative_to(new_goal)
     return starts
+
+
+# The groups of starts, by the prefix of their names: (key in --json, heading in the tables, prefix).
+START_GROUPS: tuple[tuple[str, str, str], ...] = (
+    ("shipped", "shipped starts", "start_"),
+    ("random", "random spread", "random"),
+    ("pushed", "pushed", "pushed"),
+    ("paper_cases", "paper cases", "paper_case"),
+)
 
 
 @dataclass(frozen=True)
@@ -345,8 +355,7 @@ def markdown_report(results: Sequence[ParkingResult]) -> str:
             else:
                 cells.append(f"{r.park_s:.1f} ({r.ratio:.2f})")
         lines.append(f"| {start} | {by_key[(laws[0], start)].reference_s:.1f} | " + " | ".join(cells) + " |")
-    for group, prefix in (("shipped starts", "start_"), ("random spread", "random"), ("pushed", "pushed"),
-                          ("paper cases", "paper_case")):
+    for _, group, prefix in START_GROUPS:
         table = summarise(results, prefix)
         if not any(row["runs"] for row in table.values()):
             continue

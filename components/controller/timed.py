@@ -175,7 +175,7 @@ class TimedParameters:
     # A drive's horizon is at least this many periods.  At four, a 10 Hz drive-in crept its last 16 cm at
     # 2.5 s⁻¹ (the five runs of 40 beyond 2× turn–drive–turn in the suite at 648f5b6 were all 10 Hz;
     # `objservo bench parking --rate 10 --delay 1 --laws timed --starts 0 --pushes 200 --seed 7`: ratio
-    # p50 / p90 1.83 / 2.19 at four, 1.71 / 2.03 at two).  Four had come from a 10 Hz run that
+    # p50 / p90 1.83 / 2.19 at four, 1.71 / 2.03 at two, before steer_bearing_tolerance).  Four had come from a 10 Hz run that
     # ran 10 mm past the goal with two, before the control loop read the odometry on its own clock (the
     # camera's clock then slipped under it: ClockOffset).  Raise it for a drive that brakes later than
     # motion_delay_s says.
@@ -190,8 +190,8 @@ class TimedParameters:
     # (or its sideways miss within half the zero threshold), and aims on the spot again beyond twice it:
     # driving, it steers onto the point, which costs at most twice the bearing in the final rotation.  With
     # the miss alone (1.5 mm, the filtered pose's noise) it stopped to re-aim again and again: from 0.38 m
-    # behind and 2 cm aside the median of ten runs took 1.45× turn–drive–turn at 10 Hz, 1.25× at 30 Hz
-    # (tests/test_controller_timed.py; now 1.25× and 1.05×).
+    # behind and 2 cm aside the median of ten runs took 1.45× turn–drive–turn at 10 Hz, 1.25× at 30 Hz;
+    # tests/test_controller_timed.py holds it to 1.35× and 1.15×.
     steer_bearing_tolerance: float = math.radians(2.0)
     # Closer than this a pursuit cannot keep up (its bearing turns at v·sin e/d): an aim that would lose the
     # view is replaced by a re-approach; farther, by the pursuit (which turns while it drives).
@@ -580,18 +580,18 @@ class TimedController:
         straight = self._phase is TimedPhase.CLOSING_IN and self._driving_straight
         bearing = math.atan2(-pose.t_y, pose.t_x)
         aim = bearing if pose.t_x >= 0.0 else wrap_angle(bearing - math.pi)
+        heading = robot.yaw + aim  # the heading it drives in with, and arrives at the goal with
+        cone = p.view_half_angle + p.aim_view_slack  # turning on the spot moves the object least
         aligned = abs(pose.t_y) <= (t.zero_xy if straight else 0.5 * t.zero_xy)
         if not aligned and abs(aim) <= (2.0 if straight else 1.0) * p.steer_bearing_tolerance:
             # Near enough on the point to steer onto it on the way, if the heading it arrives with keeps the
             # object in view (bench parking at 10 Hz: a start from the side drove in at 37° and lost it).
-            aligned = not p.view or abs(wrap_angle(robot.yaw + aim)) <= p.view_half_angle + p.aim_view_slack
+            aligned = not p.view or abs(wrap_angle(heading)) <= cone
         if aligned:
             self._driving_straight = True
             return aim
         if p.view:
             to_object = math.atan2(-robot.y, p.object_distance - robot.x)
-            cone = p.view_half_angle + p.aim_view_slack  # turning on the spot moves the object least
-            heading = robot.yaw + aim
             # In view here, and at the goal, where the robot arrives with this heading and the object is
             # straight ahead of the goal's axis (from 0.34 m aside an aim of 34° was in view where it was
             # decided and took the object to the image's edge at the goal).
