@@ -70,3 +70,32 @@ def test_a_run_recorded_without_images_leaves_out_the_camera_frames_and_nothing_
                  "objservo/bot7/sim/ground_truth", "objservo/bot7/matcher/correspondences",
                  "objservo/bot7/motor_driver/odometry"):
         assert not excluded(kept), kept
+
+
+@pytest.mark.parametrize("law", ["timed", "practical", "paper", "park_kuipers", "park_kuipers_ours", "reconstruction"])
+def test_every_closed_loop_law_writes_a_controller_config_that_builds_it(tmp_path, law) -> None:  # noqa: ANN001
+    """The config `objservo sim --law L` writes is read by the controller's own loader and builds the law;
+    park_kuipers_ours is Nav2's law held to the timed law's own velocity limits."""
+    from components.closed_loop.run import write_configs
+    from components.controller.config import ControllerConfig, build_law
+    from components.controller.park_kuipers import NavDockingController
+    from components.controller.timed import TimedParameters
+    from interfaces.config import load_toml_config
+
+    write_configs(tmp_path, "robot1", "virtual", "objservo", law=law)
+    config = load_toml_config(tmp_path / "controller.toml", ControllerConfig)
+    built = build_law(config)
+    expected_names = {"park_kuipers_ours": "park_kuipers"}
+    assert config.law == expected_names.get(law, law)
+    if law.startswith("park_kuipers"):
+        assert isinstance(built, NavDockingController)
+        timed = TimedParameters()
+        expected = (timed.v_max, timed.omega_max) if law == "park_kuipers_ours" else (0.5, 1.0)
+        assert (built.params.v_max, built.params.omega_max) == expected
+
+
+def test_an_unknown_closed_loop_law_is_refused_by_name() -> None:
+    from components.closed_loop.laws import controller_law_config
+
+    with pytest.raises(ValueError, match="park_kuipers_ours"):
+        controller_law_config("nav2")

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from components.closed_loop.laws import CLOSED_LOOP_LAWS
+
 
 def _configure_sim(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", help="scenario file or shipped name (start_left, start_right, start_far, "
@@ -25,11 +27,11 @@ def _configure_sim(parser: argparse.ArgumentParser) -> None:
                              "the far features too uncertain to keep)")
     parser.add_argument("--drive", choices=("odrive", "cia402"), default="odrive",
                         help="wheel drives: ODrive CANSimple (default) or CANopen CiA 402 profile velocity")
-    parser.add_argument("--law", choices=("practical", "timed", "paper", "park_kuipers", "reconstruction"),
-                        default="timed",
+    parser.add_argument("--law", choices=CLOSED_LOOP_LAWS, default="timed",
                         help="the controller's law (default timed: Algorithm 1's structure, chosen for time under the "
                              "limits; practical: Algorithm 1 made robust in discrete time; paper: Algorithm 1 as "
-                             "printed; park_kuipers: Nav2's docking law)")
+                             "printed; park_kuipers: Nav2's docking law at 0.5 m/s, 1 rad/s; park_kuipers_ours: the same at "
+                             "the timed law's 0.4 m/s, 0.8 rad/s)")
     parser.add_argument("--prepare-only", action="store_true",
                         help="teach and write the configs, print the launch command, do not run")
     parser.add_argument("--no-record", action="store_true", help="no DIR/run.mcap (and so no DIR/report.html)")
@@ -215,9 +217,9 @@ def _configure_suite(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=int, required=True, metavar="N", help="seeds 0..N-1 (or --first-seed)")
     parser.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
     parser.add_argument("--jobs", type=int, default=1, help="runs at once (default 1; each takes about one core)")
-    parser.add_argument("--law", action="append", choices=("practical", "timed", "paper", "park_kuipers", "reconstruction"),
+    parser.add_argument("--law", action="append", choices=CLOSED_LOOP_LAWS,
                         help="law to run, repeatable (default timed); e.g. --law timed --law practical --law paper "
-                             "--law park_kuipers for the side-by-side table")
+                             "--law park_kuipers_ours for the side-by-side table")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR",
                         help="DIR/scenarios, DIR/<law>/seed_<n>/, DIR/summary.json, DIR/table.md")
     parser.add_argument("--report-only", action="store_true",

@@ -28,6 +28,7 @@ import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from components.closed_loop.laws import controller_law_config
 from components.launcher.spec import LaunchSpec, load_launch
 from components.launcher.supervisor import Supervisor
 from interfaces.keys import CAMERA_IMAGE, SIM_CAMERA_FRAME
@@ -208,10 +209,6 @@ def pose_arguments(*values: float) -> list[str]:
     return [f"{value:.12f}" for value in values]
 
 
-# The simulated robot's camera-to-wheel delay (frame, matcher, estimator, controller, CAN, motor lag) for the
-# filtered laws' motion prediction; the practical law's heading noise as its README explains.
-LAW_TUNING = {"practical": "[practical]\nmotion_delay_s = 0.15\nnoise_theta = 0.0017453\n",
-              "timed": "[timed]\nmotion_delay_s = 0.15\n"}
 
 
 def write_configs(config_dir: Path, robot_id: str, can_interface: str, can_channel: str,
@@ -227,8 +224,7 @@ def write_configs(config_dir: Path, robot_id: str, can_interface: str, can_chann
         "camera.toml": f'robot_id = "{robot_id}"\nbackend = "sim"\ncalibration = "calibration.yaml"\n',
         "matcher.toml": f'robot_id = "{robot_id}"\nmodel = "model.npz"\nstamp_clock = "source"\n',
         "estimator.toml": f'robot_id = "{robot_id}"\nmodel = "model.npz"\n',
-        "controller.toml": (f'robot_id = "{robot_id}"\nlaw = "{law}"\nmodel = "model.npz"\n'
-                            + LAW_TUNING.get(law, "")),
+        "controller.toml": f'robot_id = "{robot_id}"\nmodel = "model.npz"\n' + controller_law_config(law),
         "motor_driver.toml": (f'robot_id = "{robot_id}"\n{driver_drive}[can]\ninterface = "{can_interface}"\n'
                               f'channel = "{can_channel}"\n'
                               + ("" if can_port is None else f"options = {{ port = {can_port} }}\n")),

@@ -27,7 +27,8 @@ import numpy as np
 from components.closed_loop.run import objservo_command
 
 LAW_LABELS = {"timed": "timed (default)", "practical": "paper, practical", "paper": "paper, Algorithm 1 (strict)",
-              "park_kuipers": "Park–Kuipers (Nav2 docking)", "reconstruction": "Marchand–Alamir (reconstruction)"}
+              "park_kuipers": "Park–Kuipers (Nav2 docking, 0.5 m/s, 1 rad/s)",
+              "park_kuipers_ours": "Park–Kuipers at 0.4 m/s, 0.8 rad/s", "reconstruction": "Marchand–Alamir (reconstruction)"}
 
 
 @dataclass(frozen=True)
