@@ -112,16 +112,20 @@ class LatestSubscription(Generic[M]):
         self._label = _topic_label(topic)
         self.key = key
         self._condition = threading.Condition()
-        self._pending: tuple[zenoh.ZBytes, str] | None = None
+        self._pending: tuple[zenoh.ZBytes, str, int] | None = None
+        # Of the last message taken: when Zenoh handed it over, when the taker woke up with it, and when it
+        # was decoded [time.monotonic_ns]; a consumer's own latency budget starts here (matcher node).
+        self.arrived_ns = self.woke_ns = self.decoded_ns = 0
         self._subscriber = node.session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        arrived = time.monotonic_ns()
         payload = sample.payload
         encoding = str(sample.encoding)
         with self._condition:
             if self._pending is not None:
                 self._node.count(f"dropped:{self._label}")
-            self._pending = (payload, encoding)
+            self._pending = (payload, encoding, arrived)
             self._condition.notify_all()
 
     def take(self, timeout_s: float | None = None) -> M | None:
@@ -140,9 +144,11 @@ class LatestSubscription(Generic[M]):
                 if self._node.stop_requested:
                     return None
                 self._condition.wait(timeout=0.1 if remaining is None else min(remaining, 0.1))
-            payload, encoding = self._pending
+            payload, encoding, self.arrived_ns = self._pending
             self._pending = None
+        self.woke_ns = time.monotonic_ns()
         message = self._node._decode(self._topic, self.key, payload.to_bytes(), encoding)  # noqa: SLF001
+        self.decoded_ns = time.monotonic_ns()
         return None if message is None else (cast(M, message), payload)
 
     def undeclare(self) -> None:

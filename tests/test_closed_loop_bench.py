@@ -17,6 +17,7 @@ from components.closed_loop.bench import (
     cpu_percent,
     cpu_seconds,
     matcher_split,
+    matcher_time_split,
     scenario_at_frame_rate,
     toml_document,
 )
@@ -95,6 +96,17 @@ def test_the_matcher_split_is_the_counters_difference_over_the_window() -> None:
     assert matcher_split(before, after) == {"tracked": 30, "topped_up": 4, "full": 1}
 
 
+def test_the_matcher_time_split_is_mean_ms_a_frame_over_the_window() -> None:
+    before = {"frames": 100, "time_us:queued": 5_000, "time_us:decode": 1_000, "time_us:match": 400_000}
+    after = {"frames": 150, "time_us:queued": 30_000, "time_us:decode": 11_000, "time_us:match": 600_000,
+             "time_us:publish": 2_500}
+    after["time_us:match.track"] = 150_000
+    assert matcher_time_split(before, after) == {"queued": 0.5, "decode": 0.2, "match": 4.0, "publish": 0.05,
+                                                 "match.track": 3.0}
+    assert matcher_time_split(after, after) == dict.fromkeys(("queued", "decode", "match", "publish",
+                                                              "match.track"))
+
+
 @pytest.mark.e2e
 @pytest.mark.slow
 @pytest.mark.zenoh
@@ -133,3 +145,13 @@ def test_bench_pipeline_runs_the_system_and_reports_every_stage(tmp_path: Path) 
     errors = report["estimate_error"]
     assert errors["samples"] == 0 or 0.0 <= errors["position_mm_p50"] <= errors["position_mm_p99"]
     assert all(value is not None and value > 0.0 for value in cpu.values())
+
+
+def test_tracking_settings_for_a_bench_run_are_read_as_toml_and_checked_by_the_matchers_own_type() -> None:
+    from components.closed_loop.commands import _tracking_overrides
+
+    assert _tracking_overrides(["reanchor_frames=30", "forward_backward_px = 0.5", "enabled=false"]) == {
+        "reanchor_frames": 30, "forward_backward_px": 0.5, "enabled": False}
+    for bad in (["no_such_key=1"], ["reanchor_frames=-1"], ["reanchor_frames"], ["window_px=eleven"]):
+        with pytest.raises(SystemExit):
+            _tracking_overrides(bad)

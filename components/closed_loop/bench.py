@@ -152,6 +152,7 @@ class BenchOptions:
     verbose: bool = False
     frame_rate_hz: float | None = None  # None: the scenario's
     tracking: bool = True  # False: the matcher matches every frame in full
+    tracking_overrides: dict[str, object] = field(default_factory=dict)  # the matcher's [tracking] keys
 
 
 def toml_document(tables: dict[str, object]) -> str:
@@ -282,6 +283,7 @@ def _measure(options: BenchOptions, supervisor, trace: PipelineTrace, probe: _Pr
         result["dropped_before_estimator"] = dropped["pose"]  # type: ignore[index]
         result["cpu_percent_of_one_core"] = cpu_percent(before, after, wall)
         result["matcher_frames"] = matcher_split(modes_before, modes_after)
+        result["matcher_time_ms_per_frame"] = matcher_time_split(modes_before, modes_after)
         with probe._score_lock:  # noqa: SLF001 - the probe's own lock
             errors = probe.score.estimate_error_summary()
         result["estimate_error"] = errors  # with the worst five poses, for diagnosis
@@ -297,6 +299,20 @@ def matcher_split(before: dict[str, int], after: dict[str, int]) -> dict[str, in
     """The matcher's frames in the window by how they were matched (its status counters mode:*)."""
     return {mode: after.get(f"mode:{mode}", 0) - before.get(f"mode:{mode}", 0)
             for mode in ("tracked", "topped_up", "full")}
+
+
+MATCHER_STEPS = ("queued", "decode", "match", "publish")
+
+
+def matcher_time_split(before: dict[str, int], after: dict[str, int]) -> dict[str, float | None]:
+    """Where the matcher's time went, mean ms a frame over the window (its status counters time_us:*):
+    waiting for its thread after Zenoh handed the image over, decoding it, matching, publishing."""
+    frames = after.get("frames", 0) - before.get("frames", 0)
+    # The matching's own steps (its timings: track, describe, top_up, verify; full matching's detect, ...).
+    substeps = sorted(key.removeprefix("time_us:") for key in after if key.startswith("time_us:match."))
+    return {step: (None if frames <= 0 else
+                   round((after.get(f"time_us:{step}", 0) - before.get(f"time_us:{step}", 0)) / frames / 1000, 2))
+            for step in (*MATCHER_STEPS, *substeps)}
 
 
 def run_bench(options: BenchOptions, argv: list[str]) -> int:
@@ -328,9 +344,10 @@ def run_bench(options: BenchOptions, argv: list[str]) -> int:
     run_options = SimRunOptions(scenario=scenario_name, out=out)
     with contextlib.redirect_stdout(sys.stderr):  # stdout is for the figures (one JSON object with --json)
         prepared = prepare_run(run_options, transport)
-    if not options.tracking:
+    tracking = {**options.tracking_overrides, **({} if options.tracking else {"enabled": False})}
+    if tracking:
         with (out / "config" / "matcher.toml").open("a") as config:
-            config.write("\n[tracking]\nenabled = false\n")
+            config.write("\n[tracking]\n" + toml_document(tracking))
     spec = load_launch(SIM_LAUNCH, prepared.variables)
     spec = dataclasses.replace(spec, processes=tuple(p for p in spec.processes if p.name in PIPELINE_PROCESSES))
 
@@ -350,6 +367,7 @@ def run_bench(options: BenchOptions, argv: list[str]) -> int:
         "resolution": f"{scenario.camera.width}x{scenario.camera.height}",
         "frame_rate_hz": scenario.camera.frame_rate_hz,
         "tracking": options.tracking,
+        "tracking_overrides": options.tracking_overrides,
         "can_transport": prepared.transport_label,
         "setup": "every component its own process (deploy/launch/sim.toml) on this host; Zenoh peers on "
                  "127.0.0.1; a probe process subscribes to every stage",
@@ -383,6 +401,13 @@ STAGE_LABELS = {"camera": "camera", "matcher": "matcher", "estimator": "estimato
                 "motor_driver": "motor driver", "end_to_end": "end to end"}
 
 
+def _tracking_label(result: dict[str, object]) -> str:
+    """'on', 'off', or 'on, reanchor_frames = 30' for a run with --tracking settings."""
+    overrides = result.get("tracking_overrides") or {}
+    label = "on" if result.get("tracking", True) else "off"
+    return ", ".join([label, *(f"{key} = {value}" for key, value in overrides.items())])  # type: ignore[union-attr]
+
+
 def format_markdown(result: dict[str, object]) -> str:
     """The README's pipeline table and the sentence under it, from one run's result."""
     lines = ["| stage | p50 ms | p99 ms | frames |", "|---|---|---|---|"]
@@ -397,12 +422,18 @@ def format_markdown(result: dict[str, object]) -> str:
     load = result.get("load_average_1min")
     text = (f"{result['resolution']} at {result['frame_rate_hz']:g} frames/s, {result['window_s']} s of "
             f"`{result['scenario']}`, {result['cpus']} CPUs (load average {load[0]:g}–{load[1]:g}), "  # type: ignore[index]
-            f"CAN {result['can_transport']}, tracking {'on' if result.get('tracking', True) else 'off'}. "
+            f"CAN {result['can_transport']}, tracking {_tracking_label(result)}. "
             f"CPU, % of one core: {cpu}. Of {frames['published']} frames published, "  # type: ignore[index]
             f"{frames['pose']} reached the estimator and {frames['can_send']} the bus "  # type: ignore[index]
             f"({result.get('dropped_before_estimator')} dropped before the estimator). Matcher frames: "
             f"{split.get('tracked', 0)} tracked, {split.get('topped_up', 0)} topped up, "
             f"{split.get('full', 0)} matched in full.")
+    steps = result.get("matcher_time_ms_per_frame") or {}
+    if all(steps.get(step) is not None for step in MATCHER_STEPS):
+        text += (" In the matcher, mean ms a frame: " +
+                 ", ".join(f"{step} {steps[step]:.2f}" for step in MATCHER_STEPS) + " (of which " +
+                 ", ".join(f"{step.removeprefix('match.')} {value:.2f}" for step, value in steps.items()
+                           if step.startswith("match.") and value) + ").")
     if errors.get("samples"):
         text += (f" Estimate error against ground truth: position p50 {errors['position_mm_p50']:.2f} mm, "
                  f"p99 {errors['position_mm_p99']:.2f} mm; heading p50 {errors['heading_deg_p50']:.3f}°, "
@@ -425,7 +456,9 @@ def format_table(result: dict[str, object]) -> str:
     lines.append("CPU, % of one core: " + ", ".join(f"{k} {v}" for k, v in cpu.items()))  # type: ignore[union-attr]
     split = result.get("matcher_frames", {})
     lines.append("matcher frames: " + ", ".join(f"{k} {v}" for k, v in split.items())  # type: ignore[union-attr]
-                 + f" (tracking {'on' if result.get('tracking', True) else 'off'})")
+                 + f" (tracking {_tracking_label(result)})")
+    steps = result.get("matcher_time_ms_per_frame") or {}
+    lines.append("matcher, mean ms a frame: " + ", ".join(f"{k} {v}" for k, v in steps.items()))  # type: ignore[union-attr]
     errors = result.get("estimate_error") or {}
     if errors.get("samples"):
         lines.append(f"estimate error against ground truth ({errors['samples']} poses): position p50 "  # type: ignore[index]

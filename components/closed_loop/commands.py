@@ -99,6 +99,34 @@ def _configure_bench(parser: argparse.ArgumentParser) -> None:
                         help="run the scenario's camera at HZ frames/s (default: the scenario's)")
     parser.add_argument("--no-tracking", action="store_true",
                         help="the matcher matches every frame in full (the reference path) instead of tracking")
+    parser.add_argument("--tracking", action="append", default=[], metavar="KEY=VALUE",
+                        help="a matcher [tracking] setting for this run (components/matcher/default.toml), "
+                             "repeatable, e.g. --tracking reanchor_frames=30: to weigh a setting's cost")
+
+
+def _tracking_overrides(pairs: list[str]) -> dict[str, object]:
+    """KEY=VALUE pairs (the value in TOML: 30, 0.05, false) into the matcher's [tracking] table, checked by
+    the matcher's own settings type, so that a bad one stops here and not in the running matcher."""
+    import tomllib
+
+    import msgspec
+
+    from components.matcher.tracking import TrackingSettings
+
+    overrides: dict[str, object] = {}
+    for pair in pairs:
+        key, separator, text = pair.partition("=")
+        if not separator or not key.strip():
+            raise SystemExit(f"--tracking {pair!r}: expected KEY=VALUE")
+        try:
+            overrides[key.strip()] = tomllib.loads(f"value = {text.strip()}")["value"]
+        except tomllib.TOMLDecodeError as error:
+            raise SystemExit(f"--tracking {pair!r}: the value is not TOML ({error})") from None
+    try:
+        msgspec.convert(overrides, TrackingSettings)
+    except msgspec.ValidationError as error:
+        raise SystemExit(f"--tracking: {error}") from None
+    return overrides
 
 
 def _run_bench(args: argparse.Namespace) -> int:
@@ -111,7 +139,8 @@ def _run_bench(args: argparse.Namespace) -> int:
         raise SystemExit("--frame-rate must be in (0, 1000] frames/s")
     options = BenchOptions(scenario=args.scenario, seconds=args.seconds, warmup_s=args.warmup, out=args.out,
                            as_json=args.json, verbose=args.verbose, frame_rate_hz=args.frame_rate,
-                           tracking=not args.no_tracking, markdown=args.markdown)
+                           tracking=not args.no_tracking, markdown=args.markdown,
+                           tracking_overrides=_tracking_overrides(args.tracking))
     try:
         return run_bench(options, [sys.argv[0], *sys.argv[1:]])
     except SimRunError as error:

@@ -90,6 +90,10 @@ def _serve(matcher: TrackingMatcher, model: ReferenceModel, config: MatcherConfi
                     node.set_health(ComponentHealth.DEGRADED, f"no image for {config.frame_timeout_s} s")
                 continue
             received = time.monotonic()
+            # Where a frame's time in this process goes, summed [µs] (`objservo bench pipeline` divides by
+            # the frames): from Zenoh's hand-over to this thread, decoding, matching, publishing.
+            node.count("time_us:queued", (images.woke_ns - images.arrived_ns) // 1000)
+            node.count("time_us:decode", (images.decoded_ns - images.woke_ns) // 1000)
             calibration = latest_calibration[0] if latest_calibration else None
             if calibration is None or (calibration.width, calibration.height) != (image.width, image.height):
                 node.count("skipped:no_calibration" if calibration is None else "skipped:size_mismatch")
@@ -102,6 +106,7 @@ def _serve(matcher: TrackingMatcher, model: ReferenceModel, config: MatcherConfi
             camera = cameras.get(key)
             if camera is None:
                 camera = cameras[key] = pinhole_camera(calibration)
+            matching = time.monotonic_ns()
             try:
                 result = matcher.match(image_array(image), camera)
             except Exception:  # noqa: BLE001 - one frame's failure must not end the matcher (it did: seed 9)
@@ -109,11 +114,17 @@ def _serve(matcher: TrackingMatcher, model: ReferenceModel, config: MatcherConfi
                 node.log.exception("matching failed on this frame; starting again from full matching")
                 matcher.reset()
                 continue
+            matched = time.monotonic_ns()
             stamp = None
             if config.stamp_clock == "source":
                 stamp = (image.header.source_stamp_ns or image.header.stamp_ns) + \
                     int((time.monotonic() - received) * 1e9)
             publisher.publish(correspondences_message(result, model, image, publisher.header, stamp))
+            node.count("time_us:match", (matched - matching) // 1000)
+            for step, seconds in result.timings_s.items():
+                if step != "total":
+                    node.count(f"time_us:match.{step}", int(seconds * 1e6))
+            node.count("time_us:publish", (time.monotonic_ns() - matched) // 1000)
             node.count("frames")
             node.count(f"mode:{result.mode.value}")
             if result.reanchored:

@@ -278,6 +278,7 @@ class TrackingMatcher:
         """The correspondences of one frame (see the module doc for which path makes them)."""
         start = time.perf_counter()
         gray = self._preprocess(image)
+        preprocessed = time.perf_counter()
         key = (gray.shape, camera.fx, camera.fy, camera.cx, camera.cy, tuple(camera.dist))
         if key != self._camera_key:
             self.reset()
@@ -285,14 +286,20 @@ class TrackingMatcher:
         settings = self.settings
         result: MatchResult | None = None
         merged = False
+        merge_s = 0.0
         if settings.enabled and self.tracking and self._previous is not None:
             merged = self._merge_reanchor()
-            result = self._track(gray, camera, start)
+            merge_s = time.perf_counter() - preprocessed
+            result = self._track(gray, camera, time.perf_counter())
         if result is None:
             self._job = None
             result = self._full(image, camera, start)
-        elif settings.reanchor_frames > 0 and self._since_full >= settings.reanchor_frames and self._job is None:
-            self._start_reanchor(image, camera, gray)
+        else:
+            if settings.reanchor_frames > 0 and self._since_full >= settings.reanchor_frames and self._job is None:
+                self._start_reanchor(image, camera, gray)
+            # A tracked frame's steps: the preprocessing and the re-anchoring's merge came before `track`.
+            result = _replace(result, timings_s={**result.timings_s, "preprocess": preprocessed - start,
+                                                 "merge": merge_s, "total": time.perf_counter() - start})
         self._previous = gray
         return _replace(result, reanchored=True) if merged else result
 
@@ -530,9 +537,10 @@ class TrackingMatcher:
             (x0, y0), (x1, y1) = _crop(tracks.pixels, reach, gray.shape, 1)
             image = gray[y0:y1, x0:x1]
         at = opencv_keypoint_pixels(tracks.pixels - (x0, y0), tracks.octave, feature, image.shape)
-        keypoints = [cv2.KeyPoint(float(u), float(v), float(size), float(angle), 0.0, int(octave), i)
-                     for i, ((u, v), size, angle, octave) in
-                     enumerate(zip(at, tracks.size, tracks.angle, tracks.octave))]
+        # From Python numbers in C (tolist, map): per-element numpy scalars cost 4× as much, ~0.5 ms for 300.
+        n = len(tracks)
+        keypoints = list(map(cv2.KeyPoint, at[:, 0].tolist(), at[:, 1].tolist(), tracks.size.tolist(),
+                             tracks.angle.tolist(), [0.0] * n, tracks.octave.tolist(), range(n)))
         described, descriptors = self._describer._detector.compute(image, keypoints)  # noqa: SLF001
         if descriptors is None or len(described) == 0:
             return tracks.subset(np.zeros(len(tracks), bool))
