@@ -147,11 +147,13 @@ def test_bench_pipeline_runs_the_system_and_reports_every_stage(tmp_path: Path) 
     assert all(value is not None and value > 0.0 for value in cpu.values())
 
 
-def test_tracking_settings_for_a_bench_run_are_read_as_toml_and_checked_by_the_matchers_own_type() -> None:
+def test_tracking_settings_for_a_bench_run_are_read_as_toml_and_checked_against_the_matchers_defaults() -> None:
     from components.closed_loop.commands import _tracking_overrides
 
     assert _tracking_overrides(["reanchor_frames=30", "forward_backward_px = 0.5", "enabled=false"]) == {
         "reanchor_frames": 30, "forward_backward_px": 0.5, "enabled": False}
-    for bad in (["no_such_key=1"], ["reanchor_frames=-1"], ["reanchor_frames"], ["window_px=eleven"]):
+    assert _tracking_overrides(["min_inlier_fraction=1"]) == {"min_inlier_fraction": 1}  # an int for a float
+    for bad in (["no_such_key=1"], ["reanchor_frames=0.5"], ["reanchor_frames"], ["window_px=eleven"],
+                ["enabled=1"], ["reanchor_frames=true"]):
         with pytest.raises(SystemExit):
             _tracking_overrides(bad)

@@ -285,3 +285,23 @@ def test_a_run_ends_when_a_law_rests_parked_outside_the_tolerance_or_any_law_res
     # At rest (and PARKED) since frame 0, counted from the last event (frame 20): hold 30 and 60 frames later.
     assert first["docked"][0] == 50 and "parked by its law" in first["docked"][1]
     assert first["stuck"][0] == 80 and "not parked (mode lost)" in first["stuck"][1]
+
+
+def test_out_of_view_time_leaves_out_hidden_frames_and_is_told_apart_when_searched() -> None:
+    score = RunScore()
+    # Frames 10-19: out of view, no search (the approach lost it); 40-59: hidden, then out of view from 50
+    # while the controller searches from 55; 80-89: hidden only (an occlusion: not out of view).
+    plan = {0: "approaching", 55: "searching", 62: "approaching"}
+    for i in range(100):
+        drawn = not (10 <= i < 20 or 40 <= i < 60 or 80 <= i < 90)
+        hidden = 40 <= i < 50 or 80 <= i < 90
+        frame = msgspec.structs.replace(truth(i, 0.0, 0.1, visible=drawn), object_hidden=hidden)
+        score.add_truth(frame)
+        if i in plan:
+            score.add_controller_state(_state(plan[i]))
+    episodes = score.out_of_view_episodes()
+    assert [(round(e["start_s"] / (FRAME_NS * 1e-9)), round(e["end_s"] / (FRAME_NS * 1e-9)), e["searched"])
+            for e in episodes] == [(10, 20, False), (40, 60, True), (80, 90, False)]
+    summary = score.summary("test")
+    assert summary["object_out_of_view_s"] == pytest.approx(20 * FRAME_NS * 1e-9)
+    assert summary["object_out_of_view_unsearched_s"] == pytest.approx(10 * FRAME_NS * 1e-9)

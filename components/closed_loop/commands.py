@@ -105,27 +105,28 @@ def _configure_bench(parser: argparse.ArgumentParser) -> None:
 
 
 def _tracking_overrides(pairs: list[str]) -> dict[str, object]:
-    """KEY=VALUE pairs (the value in TOML: 30, 0.05, false) into the matcher's [tracking] table, checked by
-    the matcher's own settings type, so that a bad one stops here and not in the running matcher."""
+    """KEY=VALUE pairs (the value in TOML: 30, 0.05, false) into the matcher's [tracking] table.  Checked
+    against the keys and value types of the matcher's documented defaults (components/matcher/default.toml),
+    so that a misspelt key stops here; the matcher checks the ranges as it starts."""
     import tomllib
 
-    import msgspec
-
-    from components.matcher.tracking import TrackingSettings
-
+    defaults = tomllib.loads((Path(__file__).parents[1] / "matcher" / "default.toml").read_text())["tracking"]
     overrides: dict[str, object] = {}
     for pair in pairs:
-        key, separator, text = pair.partition("=")
-        if not separator or not key.strip():
+        key, separator, text = (part.strip() for part in pair.partition("="))
+        if not separator or not key:
             raise SystemExit(f"--tracking {pair!r}: expected KEY=VALUE")
+        if key not in defaults:
+            raise SystemExit(f"--tracking {key}: not a [tracking] key; known: {', '.join(sorted(defaults))}")
         try:
-            overrides[key.strip()] = tomllib.loads(f"value = {text.strip()}")["value"]
+            value = tomllib.loads(f"value = {text}")["value"]
         except tomllib.TOMLDecodeError as error:
             raise SystemExit(f"--tracking {pair!r}: the value is not TOML ({error})") from None
-    try:
-        msgspec.convert(overrides, TrackingSettings)
-    except msgspec.ValidationError as error:
-        raise SystemExit(f"--tracking: {error}") from None
+        default = defaults[key]
+        number = (int, float) if isinstance(default, float) else type(default)
+        if isinstance(value, bool) != isinstance(default, bool) or not isinstance(value, number):
+            raise SystemExit(f"--tracking {key}: expected a value like {default!r}, got {value!r}")
+        overrides[key] = value
     return overrides
 
 
@@ -256,6 +257,9 @@ def _configure_suite(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", action="store_true",
                         help="record each run without its images (DIR/<law>/seed_<n>/run.mcap, tens of MB): a rare "
                              "event can then be read in Foxglove or replayed through the cores (replay-cores)")
+    parser.add_argument("--rescore", action="store_true",
+                        help="with --report-only: fill in, from each recorded run's run.mcap, the metrics its "
+                             "scorer did not compute yet (components/closed_loop/rescore.py)")
 
 
 def _run_suite(args: argparse.Namespace) -> int:
@@ -264,8 +268,10 @@ def _run_suite(args: argparse.Namespace) -> int:
     if args.seeds < 1 or args.jobs < 1 or args.first_seed < 0:
         raise SystemExit("--seeds and --jobs must be at least 1, --first-seed not negative")
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    if args.rescore and not args.report_only:
+        raise SystemExit("--rescore goes with --report-only (a new run is scored in full)")
     return run_suite(SuiteOptions(seeds=seeds, out=args.out, laws=args.law or ["timed"], jobs=args.jobs,
-                                  report_only=args.report_only, record=args.record))
+                                  report_only=args.report_only, record=args.record, rescore=args.rescore))
 
 
 def _configure_faults(parser: argparse.ArgumentParser) -> None:

@@ -22,7 +22,9 @@ Pure: the scorer node feeds it messages, tests feed it synthetic ones.
   them fall outside the object's events (moving or out of view, and `event_settle_s` after),
   how many searches began, and the reason of a failure (the controller's FAILED detail, or
   the mode it ended in);
-- object in view: the fraction of frames in which the object was drawn (not hidden, on screen);
+- object in view: the fraction of frames in which the object was drawn (not hidden, on screen); the time
+  it was out of the camera's view without being hidden, in all and in the stretches without a search (the
+  approach lost it, where a law that keeps it in view by construction has 0);
 - stop after loss: for each window in which the object was hidden, how long
   after the loss no wheel moved faster than `stopped_speed` (|v| + |ω|·r, r the
   half track; simulation time), and the speed it braked from.
@@ -192,6 +194,41 @@ class RunScore:
 
     def object_in_view_fraction(self) -> float | None:
         return sum(s.visible for s in self.samples) / len(self.samples) if self.samples else None
+
+    def out_of_view_episodes(self) -> list[dict[str, float | bool]]:
+        """Every stretch of frames in which the object was not drawn (hidden by the scenario or out of the
+        camera's view): its start and end [s], how long of it the object was out of view without being
+        hidden (the law's doing, or a push's), and whether the controller searched during it."""
+        episodes: list[dict[str, float | bool]] = []
+        start: int | None = None
+        for index, sample in enumerate([*self.samples, None]):
+            if sample is not None and not sample.visible:
+                if start is None:
+                    start = index
+                continue
+            if start is None:
+                continue
+            stretch = self.samples[start:index]
+            end_s = sample.t_s if sample is not None else stretch[-1].t_s
+            times = [s.t_s for s in stretch] + [end_s]
+            out_s = sum(b - a for a, b, s in zip(times, times[1:], stretch) if not s.hidden)
+            episodes.append({"start_s": stretch[0].t_s, "end_s": end_s, "out_of_view_s": out_s,
+                             "searched": self._searched_between(stretch[0].t_s, end_s)})
+            start = None
+        return episodes
+
+    def _searched_between(self, start_s: float, end_s: float) -> bool:
+        """Was the controller searching at any time in [start_s, end_s]?"""
+        searching = ControllerMode.SEARCHING.value
+        before = [mode for t_s, mode, _ in self.mode_log if t_s <= start_s]
+        return (bool(before) and before[-1] == searching) or any(
+            mode == searching and start_s <= t_s <= end_s for t_s, mode, _ in self.mode_log)
+
+    def out_of_view_s(self, *, unsearched_only: bool = False) -> float:
+        """Time the object was out of the camera's view without being hidden [s]; `unsearched_only`: in
+        stretches in which the controller did not search (the object lost by the approach itself)."""
+        return sum((float(e["out_of_view_s"]) for e in self.out_of_view_episodes()
+                    if not (unsearched_only and e["searched"])), 0.0)
 
     def stop_after_failed_s(self) -> float | None:
         """From the controller's first FAILED to the first frame after which no wheel moves faster than
@@ -473,6 +510,8 @@ class RunScore:
             "modes": [{"t_s": round(t, 3), "mode": mode, "detail": detail} for t, mode, detail in self.mode_log[-50:]],
             "searches": self.searches(),
             "object_in_view_fraction": self.object_in_view_fraction(),
+            "object_out_of_view_s": self.out_of_view_s(),
+            "object_out_of_view_unsearched_s": self.out_of_view_s(unsearched_only=True),
             "failure_reason": self.failure_reason(),
             "stop_after_failed_s": self.stop_after_failed_s(),
             "stop_after_loss_s": self.stop_delays_after_loss_s(),

@@ -39,6 +39,7 @@ class SuiteOptions:
     jobs: int = 1
     report_only: bool = False  # only re-read DIR/<law>/seed_<n>/summary.json and write the table
     record: bool = False  # each run recorded without its images (objservo sim --no-images)
+    rescore: bool = False  # with report_only: fill in the metrics a run's scorer lacked from its recording
     position_m: float = 0.01
     heading_deg: float = 0.5
 
@@ -137,6 +138,8 @@ def run_record(seed: int, summary: dict[str, Any], options: SuiteOptions) -> dic
             "mode_changes": summary.get("mode_changes"),
             "mode_changes_outside_events": summary.get("mode_changes_outside_events"),
             "object_in_view_fraction": summary.get("object_in_view_fraction"),
+            "object_out_of_view_s": summary.get("object_out_of_view_s"),
+            "object_out_of_view_unsearched_s": summary.get("object_out_of_view_unsearched_s"),
             "searches": summary.get("searches"), "failure_reason": None if success else reason,
             "returncode": summary.get("_returncode"), "wall_s": summary.get("_wall_s")}
 
@@ -189,6 +192,11 @@ def aggregate(records: list[dict[str, Any]]) -> dict[str, Any]:
         "mode_changes_mean": float(np.mean(values("mode_changes"))) if values("mode_changes") else None,
         "mode_changes_outside_events_max": max(values("mode_changes_outside_events"), default=None),
         "object_in_view_fraction_min": min(values("object_in_view_fraction"), default=None),
+        # Out of the camera's view (not hidden) in stretches without a search: the approach lost it.
+        "object_out_of_view_scored_runs": len(values("object_out_of_view_unsearched_s")),
+        "object_out_of_view_unsearched_runs": sum(1 for v in values("object_out_of_view_unsearched_s") if v > 0),
+        "object_out_of_view_unsearched_s_max": max(values("object_out_of_view_unsearched_s"), default=None),
+        "object_out_of_view_s_max": max(values("object_out_of_view_s"), default=None),
         "searches": int(sum(values("searches"))),
         "failures": [{"seed": r["seed"], "reason": r["failure_reason"]} for r in records if not r["success"]],
     }
@@ -237,7 +245,12 @@ def markdown_table(per_law: dict[str, dict[str, Any]]) -> str:
                      f"{_fmt(a.get('rest_after_last_move_s_p90'))} s; ÷ turn–drive–turn from the object's last move "
                      f"or reappearance, whichever is later, p50 / p90 "
                      f"{_fmt(a.get('park_over_reference_after_event_p50'), 2)} / "
-                     f"{_fmt(a.get('park_over_reference_after_event_p90'), 2)}")
+                     f"{_fmt(a.get('park_over_reference_after_event_p90'), 2)}"
+                     + (f"; out of the camera's view (not hidden) without a search in "
+                        f"{a['object_out_of_view_unsearched_runs']} of {a['object_out_of_view_scored_runs']} runs "
+                        f"(longest {_fmt(a.get('object_out_of_view_unsearched_s_max'), 2)} s; with searches, "
+                        f"{_fmt(a.get('object_out_of_view_s_max'), 2)} s)"
+                        if a.get("object_out_of_view_scored_runs") else ""))
     failures = [(law, f) for law, a in per_law.items() for f in a["failures"]]
     if failures:
         lines.append("")
@@ -260,6 +273,13 @@ def run_suite(options: SuiteOptions) -> int:
         if options.report_only:
             summary_file = folder / "summary.json"
             summary = json.loads(summary_file.read_text()) if summary_file.exists() else {"_returncode": "not run"}
+            if options.rescore:
+                from components.closed_loop.rescore import fill_in
+
+                filled = fill_in(summary, folder)
+                if filled is not summary:
+                    summary_file.write_text(json.dumps(filled, indent=2) + "\n")
+                summary = filled
         else:
             summary = run_one(scenarios[seed], folder, law, limits[seed], record=options.record)
         record = run_record(seed, summary, options)
