@@ -7,6 +7,7 @@ in a view is the projection at the view's known pose (synthetic.project).
 
 from __future__ import annotations
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -102,18 +103,22 @@ def test_drift_does_not_accumulate_over_many_frames(model) -> None:  # noqa: ANN
     assert len(survivors) >= 5 and np.median(end_error) < 1.5
 
 
-def test_a_track_pushed_off_its_point_is_dropped_not_followed(model, trajectory) -> None:  # noqa: ANN001
-    """Optical flow follows whatever patch it is given; the check against the model point catches it."""
+@pytest.mark.parametrize("background", [True, False])
+def test_a_track_pushed_off_its_point_is_dropped_not_followed(model, trajectory, background) -> None:  # noqa: ANN001
+    """Optical flow follows whatever patch it is given; the check against the model point catches it
+    (in a thread, its verdict applied one frame later; or in the frame itself)."""
     poses, images = trajectory
-    tracker = TrackingMatcher(FeatureMatcher.for_model(model))
+    tracker = TrackingMatcher(FeatureMatcher.for_model(model),
+                              msgspec.structs.replace(TrackingSettings(), describe_in_background=background))
     tracker.match(images[0], CAMERA)
     tracks = tracker._tracks  # noqa: SLF001 - the state to corrupt
     assert tracks is not None
     shifted = np.zeros(len(tracks), bool)
     shifted[::2] = True  # half of them 4 px off, as a drifting tracker would leave them
     tracker._tracks = tracks.moved_to(tracks.pixels + np.where(shifted[:, None], [4.0, 3.0], 0.0))  # noqa: SLF001
-    # The descriptor check runs every describe_every-th tracked frame: by then they are gone.
-    every = tracker.settings.describe_every
+    # The descriptor check runs every describe_every-th tracked frame: by then (or the frame after, when
+    # it runs in a thread) they are gone.
+    every = tracker.settings.describe_every + int(background)
     for k in range(1, every + 1):
         result = tracker.match(images[k], CAMERA)
         assert result.mode is not MatchMode.FULL

@@ -24,7 +24,9 @@ costs a few milliseconds:
    drift cannot accumulate: every surviving track is tied to the model.  It
    runs on every `describe_every`-th tracked frame (ORB's pyramid over the
    tracks' region is most of a tracked frame's cost); between, the
-   verification guards every frame.
+   verification guards every frame.  By default off the frame's path: frame
+   k's tracks are checked in a thread while frame k is published, and the
+   tracks that failed are dropped as frame k+1 begins.
 3. **Verify** the tracks geometrically exactly as full matching does
    (planar-motion RANSAC against the model's normalised points, geometry.py).
 4. **Top up** when fewer than `top_up_below` × the tracks of the last full
@@ -114,6 +116,9 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         are this close to where it found them, at the median (TrackingMatcher._with_missed).
     describe_every: the descriptor check (step 2) runs on every this-many-th tracked frame (1: every
         frame); between, the verification guards each frame.
+    describe_in_background: the check of frame k's tracks runs in a thread while frame k is published,
+        and its verdict is applied as frame k+1 begins (waiting for it if it is not done: the same tracks
+        go, one frame later); False: in frame k, before its verification.
     """
 
     enabled: bool = True
@@ -142,6 +147,7 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     max_missed_reanchors: Annotated[int, msgspec.Meta(ge=0, le=100)] = 2
     missed_agreement_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.5
     describe_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 3
+    describe_in_background: bool = True
 
 
 @dataclass(frozen=True)
@@ -245,12 +251,18 @@ class TrackingMatcher:
         self._reanchor_matcher = FeatureMatcher(matcher.reference, matcher.settings)
         self._executor: ThreadPoolExecutor | None = None
         self._job: _ReanchorJob | None = None
+        # The descriptor check off the frame's path: its own describer (not shared across threads).
+        self._background_describer = (FeatureExtractor(matcher.extractor.settings)
+                                      if self._describer is not None and settings.describe_in_background else None)
+        self._describe_executor: ThreadPoolExecutor | None = None
+        self._verdict: Future[tuple[Tracks, Tracks]] | tuple[Tracks, Tracks] | None = None
 
     def reset(self) -> None:
         """Forget the tracks: the next frame is matched in full."""
         self._previous, self._tracks, self._acquired, self._since_full = None, None, None, 0
         self._motion_model = None
         self._job = None  # a re-anchoring still running finishes unread
+        self._verdict = None  # so does a descriptor check
 
     def warm(self, image: npt.NDArray[Any], camera: Any) -> MatchResult:
         """Run every path once (full matching, optical flow, descriptors at given pixels), then reset.
@@ -266,7 +278,11 @@ class TrackingMatcher:
         grid = Tracks(np.zeros(n, np.int64), np.column_stack((u.ravel(), v.ravel())),
                       np.full(n, 31.0, np.float32), np.zeros(n, np.float32), np.zeros(n, np.int32), np.zeros(n),
                       np.zeros(n), np.zeros(n, np.int32))
-        self._check_descriptors(self._follow(grid, gray, gray), gray)
+        followed = self._follow(grid, gray, gray)
+        self._check_descriptors(followed, gray)
+        if self._background_describer is not None:
+            self._submit_check(followed, gray)
+            self._collect_verdict()
         self.reset()
         return result
 
@@ -286,10 +302,13 @@ class TrackingMatcher:
         settings = self.settings
         result: MatchResult | None = None
         merged = False
-        merge_s = 0.0
+        merge_s = describe_s = 0.0
         if settings.enabled and self.tracking and self._previous is not None:
+            self._apply_verdict()  # before the merge, whose tracks the last frame's check did not see
+            checked = time.perf_counter()
+            describe_s = checked - preprocessed
             merged = self._merge_reanchor()
-            merge_s = time.perf_counter() - preprocessed
+            merge_s = time.perf_counter() - checked
             result = self._track(gray, camera, time.perf_counter())
         if result is None:
             self._job = None
@@ -298,21 +317,25 @@ class TrackingMatcher:
             if settings.reanchor_frames > 0 and self._since_full >= settings.reanchor_frames and self._job is None:
                 self._start_reanchor(image, camera, gray)
             # A tracked frame's steps: the preprocessing and the re-anchoring's merge came before `track`.
-            result = _replace(result, timings_s={**result.timings_s, "preprocess": preprocessed - start,
-                                                 "merge": merge_s, "total": time.perf_counter() - start})
+            timings = {**result.timings_s, "preprocess": preprocessed - start, "merge": merge_s,
+                       "total": time.perf_counter() - start}
+            timings["describe"] = timings.get("describe", 0.0) + describe_s  # the verdict waited for, applied
+            result = _replace(result, timings_s=timings)
         self._previous = gray
         return _replace(result, reanchored=True) if merged else result
 
     def close(self) -> None:
         """Stop the re-anchoring thread (a running job is finished first)."""
-        if self._executor is not None:
-            self._executor.shutdown(wait=True)
-            self._executor = None
+        for executor in (self._executor, self._describe_executor):
+            if executor is not None:
+                executor.shutdown(wait=True)
+        self._executor = self._describe_executor = None
 
     # --- the two paths -------------------------------------------------------------
 
     def _full(self, image: npt.NDArray[Any], camera: Any, start: float) -> MatchResult:
         result = self.matcher.match(image, camera)
+        self._verdict = None  # its tracks are gone
         self._since_full = 1
         self._tracked_frames = 0
         self._tracks = None if result.lost else self._capped(Tracks.of(result))
@@ -332,7 +355,8 @@ class TrackingMatcher:
         round_trip = self._tracked_frames % settings.forward_backward_every == 0
         tracks = self._follow(self._tracks, self._previous, gray, round_trip=round_trip)
         followed = time.perf_counter()
-        if self._tracked_frames % settings.describe_every == 0:
+        describe_now = self._tracked_frames % settings.describe_every == 0
+        if describe_now and self._background_describer is None:
             tracks = self._check_descriptors(tracks, gray)
         described = time.perf_counter()
         if len(tracks) < settings.min_tracks:
@@ -357,6 +381,8 @@ class TrackingMatcher:
         kept = tracks.subset(keep)
         self._tracks = kept
         self._since_full += 1
+        if describe_now and self._background_describer is not None:
+            self._submit_check(kept, gray)
         return MatchResult(
             reference_indices=kept.reference_indices, pixels=kept.pixels, normalized=normalized[keep],
             distances=kept.distance, keypoints_detected=detected, tentative=len(tracks), verified=verified,
@@ -520,12 +546,15 @@ class TrackingMatcher:
             (forward[:, 1] <= y1 - 2)
         return tracks.subset(keep).moved_to(forward[keep])
 
-    def _check_descriptors(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
-        """Describe each track at its new pixel (no detection); keep those that still look like their model point."""
+    def _check_descriptors(self, tracks: Tracks, gray: npt.NDArray[np.uint8],
+                           describer: FeatureExtractor | None = None) -> Tracks:
+        """Describe each track at its new pixel (no detection); keep those that still look like their model point.
+        `describer`: the extractor to describe with (a thread's own; default the frame path's)."""
         import cv2
 
+        describer = describer or self._describer
         limit = self.settings.max_descriptor_distance
-        if self._describer is None or limit <= 0 or len(tracks) == 0:
+        if describer is None or limit <= 0 or len(tracks) == 0:
             return tracks
         x0, y0 = 0, 0
         image = gray
@@ -541,7 +570,7 @@ class TrackingMatcher:
         n = len(tracks)
         keypoints = list(map(cv2.KeyPoint, at[:, 0].tolist(), at[:, 1].tolist(), tracks.size.tolist(),
                              tracks.angle.tolist(), [0.0] * n, tracks.octave.tolist(), range(n)))
-        described, descriptors = self._describer._detector.compute(image, keypoints)  # noqa: SLF001
+        described, descriptors = describer._detector.compute(image, keypoints)  # noqa: SLF001
         if descriptors is None or len(described) == 0:
             return tracks.subset(np.zeros(len(tracks), bool))
         # compute() drops keypoints too near the border to describe: class_id says which remain.
@@ -552,6 +581,45 @@ class TrackingMatcher:
                              self.settings.descriptor_floor)
         good = (distances <= limit) & (distances <= allowed)
         return tracks.subset(which[good]).checked(distances[good])
+
+    def _submit_check(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> None:
+        """The descriptor check of this frame's tracks, in a thread; its verdict is applied by the next frame."""
+        if self._describe_executor is None:
+            self._describe_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="matcher-describe",
+                                                         initializer=_yield_to_the_frames)
+        self._verdict = self._describe_executor.submit(
+            lambda: (tracks, self._check_descriptors(tracks, gray, self._background_describer)))
+
+    def _collect_verdict(self) -> tuple[Tracks, Tracks] | None:
+        """(the tracks checked, those that passed) of the check under way, waiting for it; None if none."""
+        verdict, self._verdict = self._verdict, None
+        if verdict is None:
+            return None
+        if isinstance(verdict, Future):
+            try:
+                return verdict.result()
+            except Exception:  # noqa: BLE001 - a failed check leaves the tracks as they are
+                return None
+        return verdict
+
+    def _apply_verdict(self) -> None:
+        """Drop the tracks the last check failed, and note the distances of those it passed; tracks it did
+        not see (none, as it checks a frame's whole output, but a top-up may follow) are kept as they are."""
+        verdict = self._collect_verdict()
+        if verdict is None or self._tracks is None:
+            return
+        checked, passed = verdict
+        tracks = self._tracks
+        failed = np.setdiff1d(checked.reference_indices, passed.reference_indices)
+        keep = ~np.isin(tracks.reference_indices, failed)
+        distance = tracks.distance.copy()
+        order = np.argsort(passed.reference_indices, kind="stable")
+        slot = np.minimum(np.searchsorted(passed.reference_indices[order], tracks.reference_indices),
+                          max(len(order) - 1, 0))
+        if len(order):
+            found = passed.reference_indices[order][slot] == tracks.reference_indices
+            distance[found] = passed.distance[order][slot[found]]
+        self._tracks = tracks.checked(distance).subset(keep)
 
     def _detect_uncovered(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> tuple[Tracks, int]:
         """New model points from a small detection where the object's region has no track."""
