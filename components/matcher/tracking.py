@@ -41,7 +41,7 @@ costs a few milliseconds:
    frame's path: frame k is matched in full in a background thread (OpenCV
    releases the GIL, so it runs on another core) while frames k+1, k+2, ... are
    tracked; when it is done, its matches replace the tracks: each is followed
-   from frame k to the latest frame (forward–backward and descriptor checked),
+   from frame k to the latest frame (forward–backward and descriptor checked, the latter with that frame's output),
    and tracks it did not find are dropped.  Full matching stays the reference,
    no track lives longer than one re-anchoring period without a detection
    putting it on its point, and it takes the detection's position (at the
@@ -256,6 +256,7 @@ class TrackingMatcher:
                                       if self._describer is not None and settings.describe_in_background else None)
         self._describe_executor: ThreadPoolExecutor | None = None
         self._verdict: Future[tuple[Tracks, Tracks]] | tuple[Tracks, Tracks] | None = None
+        self._check_merged = False  # a re-anchoring's tracks merged unchecked: this frame's check is due
 
     def reset(self) -> None:
         """Forget the tracks: the next frame is matched in full."""
@@ -263,6 +264,7 @@ class TrackingMatcher:
         self._motion_model = None
         self._job = None  # a re-anchoring still running finishes unread
         self._verdict = None  # so does a descriptor check
+        self._check_merged = False
 
     def warm(self, image: npt.NDArray[Any], camera: Any) -> MatchResult:
         """Run every path once (full matching, optical flow, descriptors at given pixels), then reset.
@@ -355,7 +357,8 @@ class TrackingMatcher:
         round_trip = self._tracked_frames % settings.forward_backward_every == 0
         tracks = self._follow(self._tracks, self._previous, gray, round_trip=round_trip)
         followed = time.perf_counter()
-        describe_now = self._tracked_frames % settings.describe_every == 0
+        describe_now = self._tracked_frames % settings.describe_every == 0 or self._check_merged
+        self._check_merged = False
         if describe_now and self._background_describer is None:
             tracks = self._check_descriptors(tracks, gray)
         described = time.perf_counter()
@@ -450,7 +453,11 @@ class TrackingMatcher:
         # accumulated steps). Tracks full matching did not find are dropped.
         anchored = self._capped(Tracks.of(full))
         if job.gray is not self._previous:
-            anchored = self._check_descriptors(self._follow(anchored, job.gray, self._previous), self._previous)
+            anchored = self._follow(anchored, job.gray, self._previous)
+            if self._background_describer is None:
+                anchored = self._check_descriptors(anchored, self._previous)
+            else:  # checked in the thread with this frame's output (_track), off the frame's path
+                self._check_merged = True
         if len(anchored) < self.settings.min_tracks:
             # Followed from its frame to the previous one, too few of full matching's points survived (the
             # view moved on meanwhile): the tracks stay as they are, and the next re-anchoring tries again.
