@@ -131,6 +131,30 @@ def test_a_track_pushed_off_its_point_is_dropped_not_followed(model, trajectory,
     assert np.mean(errors < 3.0) >= 0.95
 
 
+def test_a_verdict_from_the_thread_drops_and_updates_exactly_what_the_check_in_the_frame_would(
+        model, trajectory) -> None:  # noqa: ANN001
+    poses, images = trajectory
+    tracker = TrackingMatcher(FeatureMatcher.for_model(model))
+    tracker.match(images[0], CAMERA)
+    tracks = tracker._tracks  # noqa: SLF001 - the state the verdict applies to
+    assert tracks is not None and len(tracks) > 20
+    shifted = np.zeros(len(tracks), bool)
+    shifted[::3] = True
+    tracks = tracks.moved_to(tracks.pixels + np.where(shifted[:, None], [4.0, 3.0], 0.0))
+    gray = tracker._preprocess(images[0])  # noqa: SLF001
+    in_frame = tracker._check_descriptors(tracks, gray)  # noqa: SLF001
+    tracker._tracks = tracks  # noqa: SLF001
+    tracker._submit_check(tracks, gray)  # noqa: SLF001
+    tracker._apply_verdict()  # noqa: SLF001
+    applied = tracker._tracks  # noqa: SLF001
+    assert applied is not None and 0 < len(applied) < len(tracks)
+    assert np.array_equal(applied.reference_indices, in_frame.reference_indices)
+    assert np.array_equal(applied.distance, in_frame.distance)
+    assert not np.array_equal(applied.distance, tracks.subset(np.isin(tracks.reference_indices,
+                                                                      applied.reference_indices)).distance)
+    tracker.close()
+
+
 def occluded(image: np.ndarray, box: tuple[int, int, int, int], seed: int) -> np.ndarray:
     """The image with a textured occluder (a nearer object: its own texture, its own motion) over box."""
     x0, y0, x1, y1 = box
