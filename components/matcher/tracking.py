@@ -587,7 +587,9 @@ class TrackingMatcher:
         allowed = np.maximum(tracks.anchor_distance[which] + self.settings.descriptor_margin,
                              self.settings.descriptor_floor)
         good = (distances <= limit) & (distances <= allowed)
-        return tracks.subset(which[good]).checked(distances[good])
+        # In the tracks' own order (compute() returns them by octave): a check drops tracks, it does not sort them.
+        order = np.argsort(which[good], kind="stable")
+        return tracks.subset(which[good][order]).checked(distances[good][order])
 
     def _submit_check(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> None:
         """The descriptor check of this frame's tracks, in a thread; its verdict is applied by the next frame."""
@@ -610,23 +612,11 @@ class TrackingMatcher:
         return verdict
 
     def _apply_verdict(self) -> None:
-        """Drop the tracks the last check failed, and note the distances of those it passed; tracks it did
-        not see (none, as it checks a frame's whole output, but a top-up may follow) are kept as they are."""
+        """The tracks the last check passed, with their new distances, in place of the tracks it checked: those
+        of the frame before, unchanged since (a full matching or a reset in between dropped the verdict)."""
         verdict = self._collect_verdict()
-        if verdict is None or self._tracks is None:
-            return
-        checked, passed = verdict
-        tracks = self._tracks
-        failed = np.setdiff1d(checked.reference_indices, passed.reference_indices)
-        keep = ~np.isin(tracks.reference_indices, failed)
-        distance = tracks.distance.copy()
-        order = np.argsort(passed.reference_indices, kind="stable")
-        slot = np.minimum(np.searchsorted(passed.reference_indices[order], tracks.reference_indices),
-                          max(len(order) - 1, 0))
-        if len(order):
-            found = passed.reference_indices[order][slot] == tracks.reference_indices
-            distance[found] = passed.distance[order][slot[found]]
-        self._tracks = tracks.checked(distance).subset(keep)
+        if verdict is not None and verdict[0] is self._tracks:
+            self._tracks = verdict[1]
 
     def _detect_uncovered(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> tuple[Tracks, int]:
         """New model points from a small detection where the object's region has no track."""
