@@ -143,7 +143,11 @@ class FeatureExtractor:
         Descriptors are uint8 for binary features, float32 for SIFT; an image
         without keypoints gives an empty (0, D) array.
         """
-        gray = self.preprocess(image)
+        return self.detect_and_compute_preprocessed(self.preprocess(image), mask)
+
+    def detect_and_compute_preprocessed(self, gray: UInt8Image, mask: npt.NDArray[np.uint8] | None = None
+                                        ) -> tuple[list[Any], npt.NDArray[Any]]:
+        """`detect_and_compute` of an image `preprocess` already made (a caller that needs it too)."""
         if mask is not None and mask.shape != gray.shape:
             raise FeatureError(f"mask shape {mask.shape} differs from image shape {gray.shape}")
         keypoints, descriptors = self._detector.detectAndCompute(gray, mask)

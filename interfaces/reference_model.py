@@ -10,7 +10,12 @@ each kept feature i of the object,
     depth_sigma[i]  = its standard deviation [m] (sensor quantisation/noise, or triangulation)
     descriptors[i]  = uint8 row (ORB, AKAZE) or float32 row (SIFT)
 
-so P*_i = X*_i · (1, x*_i, y*_i).  With it: the calibration of the reference
+so P*_i = X*_i · (1, x*_i, y*_i).  Optionally the reference image itself, 8-bit grey as
+taught (`reference_image`, image_height × image_width), and the object's region in it
+(`reference_mask`, uint8, non-zero on the object): the matcher aligns each match to its taught
+patch with them (components/matcher/subpixel.py); a model without the image matches to the
+detector's pixel.
+With it: the calibration of the reference
 image, the feature settings (type, parameters, preprocessing: the matcher
 describes the query the same way), the image size, a model id (carried by every
 FeatureCorrespondences message), where the depth came from, and the record of
@@ -23,7 +28,8 @@ a flipped byte is detected) holding the arrays above under their names, plus
 `feature`, `image_size`, `calibration`, `depth_source`, `provenance`,
 `selection` and `created_utc`.  It is loaded with allow_pickle=False and
 validated member by member; any problem raises `ModelFormatError` naming the
-file and the problem.  Version 1 stored ORB's `KeyPoint.pt` as the pixels, up to a
+file and the problem.  `reference_image` and `reference_mask`, when the model has them, are two more
+members (optional: a reader of version 2 without them ignores them).  Version 1 stored ORB's `KeyPoint.pt` as the pixels, up to a
 pixel off at ORB's coarse levels (`interfaces.features.level_zero_pixels`); such a
 model is read with its ORB pixels moved to where the keypoints are and its
 normalised coordinates made anew from them (its depths and descriptors are kept).
@@ -135,6 +141,8 @@ class ReferenceModel:
     depth_source: DepthSource
     provenance: dict[str, Any] = field(default_factory=dict)
     created_utc: str = ""
+    reference_image: npt.NDArray[np.uint8] | None = None  # grey, as taught (module doc)
+    reference_mask: npt.NDArray[np.uint8] | None = None  # non-zero on the object
 
     def __post_init__(self) -> None:
         problem = _consistency_problem(self)
@@ -171,6 +179,7 @@ def utc_now() -> str:
 _ARRAYS = ("pixels", "normalized", "depths", "depth_sigma", "descriptors", "keypoint_size",
            "keypoint_angle", "keypoint_response", "keypoint_octave", "dropped_pixels",
            "dropped_reasons")
+_REFERENCE_IMAGES = ("reference_image", "reference_mask")
 
 
 def save_model(model: ReferenceModel, path: str | os.PathLike[str]) -> Path:
@@ -198,6 +207,9 @@ def save_model(model: ReferenceModel, path: str | os.PathLike[str]) -> Path:
         "dropped_pixels": model.selection.dropped_pixels,
         "dropped_reasons": model.selection.dropped_reasons,
     }
+    for name in _REFERENCE_IMAGES:
+        if getattr(model, name) is not None:
+            arrays[name] = getattr(model, name)
     encoded = json.dumps(metadata, sort_keys=True, allow_nan=False).encode("utf-8")
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp",
@@ -225,6 +237,7 @@ def load_model(path: str | os.PathLike[str]) -> ReferenceModel:
                 raise ModelFormatError(f"{path}: not a reference model (missing {', '.join(missing)})")
             raw = archive["metadata"]
             arrays = {name: archive[name] for name in _ARRAYS}
+            images = {name: archive[name] for name in _REFERENCE_IMAGES if name in members}
     except ModelFormatError:
         raise
     except Exception as error:  # noqa: BLE001 - numpy's readers raise anything on a corrupt archive
@@ -237,12 +250,13 @@ def load_model(path: str | os.PathLike[str]) -> ReferenceModel:
     except (UnicodeDecodeError, json.JSONDecodeError, TypeError, ValueError) as error:
         raise ModelFormatError(f"{path}: metadata is not JSON ({error})") from None
     try:
-        return _from_parts(metadata, arrays)
+        return _from_parts(metadata, arrays, images)
     except ModelFormatError as error:
         raise ModelFormatError(f"{path}: {error}") from None
 
 
-def _from_parts(metadata: Any, arrays: dict[str, np.ndarray]) -> ReferenceModel:
+def _from_parts(metadata: Any, arrays: dict[str, np.ndarray], images: dict[str, np.ndarray] | None = None
+                ) -> ReferenceModel:
     if not isinstance(metadata, dict):
         raise ModelFormatError("metadata is not a JSON object")
     if metadata.get("format") != MODEL_FORMAT:
@@ -282,7 +296,7 @@ def _from_parts(metadata: Any, arrays: dict[str, np.ndarray]) -> ReferenceModel:
         keypoint_size=arrays["keypoint_size"], keypoint_angle=arrays["keypoint_angle"],
         keypoint_response=arrays["keypoint_response"], keypoint_octave=arrays["keypoint_octave"],
         selection=selection, depth_source=depth_source, provenance=provenance,
-        created_utc=str(metadata.get("created_utc", "")))
+        created_utc=str(metadata.get("created_utc", "")), **(images or {}))
 
 
 def _version_1_positions(pixels: np.ndarray, normalized: np.ndarray, octave: np.ndarray, feature: FeatureSettings,
@@ -338,6 +352,14 @@ def _consistency_problem(model: ReferenceModel) -> str:
                 f"{np.dtype(model.feature.descriptor_dtype).name}, got {descriptors.dtype}")
     if model.feature.descriptor_dtype == np.float32 and not np.isfinite(descriptors).all():
         return "descriptors have non-finite values"
+    for name in _REFERENCE_IMAGES:
+        image = getattr(model, name)
+        if image is not None and (not isinstance(image, np.ndarray) or image.dtype != np.uint8
+                                  or image.shape != (model.image_height, model.image_width)):
+            return (f"{name} must be uint8 of shape ({model.image_height}, {model.image_width}), got "
+                    f"{getattr(image, 'dtype', type(image))} {getattr(image, 'shape', '')}")
+    if model.reference_mask is not None and model.reference_image is None:
+        return "reference_mask without reference_image"
     selection = model.selection
     if selection.dropped_pixels.shape != (selection.dropped_reasons.shape[0], 2) or \
             selection.dropped_reasons.ndim != 1:

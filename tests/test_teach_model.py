@@ -50,6 +50,19 @@ def test_round_trip_keeps_every_member(model: ReferenceModel, tmp_path: Path) ->
     assert loaded.selection.counts() == model.selection.counts()
     np.testing.assert_array_equal(loaded.selection.dropped_pixels, model.selection.dropped_pixels)
     np.testing.assert_allclose(loaded.points(), model.points())
+    assert loaded.reference_image is not None and loaded.reference_image.dtype == np.uint8
+    np.testing.assert_array_equal(loaded.reference_image, model.reference_image)
+    assert loaded.reference_mask is not None and set(np.unique(loaded.reference_mask)) <= {0, 255}
+    np.testing.assert_array_equal(loaded.reference_mask, model.reference_mask)
+
+
+def test_a_model_without_its_reference_image_still_loads(model: ReferenceModel, tmp_path: Path) -> None:
+    path = save_model(model, tmp_path / "bed.npz")
+    without = _rewrite(path, tmp_path / "no_mask.npz", drop="reference_mask")
+    assert load_model(without).reference_mask is None and load_model(without).reference_image is not None
+    loaded = load_model(_rewrite(without, tmp_path / "no_image.npz", drop="reference_image"))
+    assert loaded.reference_image is None
+    np.testing.assert_array_equal(loaded.pixels, model.pixels)
 
 
 def test_points_are_depth_times_bearing(model: ReferenceModel) -> None:
@@ -163,6 +176,9 @@ def test_inconsistent_members_are_refused(model: ReferenceModel, tmp_path: Path)
         "nan": ({"normalized": np.full((n, 2), np.nan)}, "non-finite"),
         "shape": ({"pixels": model.pixels[:-1]}, "pixels must have shape"),
         "dtype": ({"descriptors": model.descriptors.astype(np.float32)}, "descriptors must be uint8"),
+        "image": ({"reference_image": model.reference_image[:-1]}, "reference_image must be uint8 of shape"),
+        "image_dtype": ({"reference_image": model.reference_image.astype(np.float32)},
+                        "reference_image must be uint8"),
     }
     for name, (arrays, message) in cases.items():
         with pytest.raises(ModelFormatError, match=message):

@@ -37,6 +37,7 @@ from components.matcher.teach.two_view import (
 )
 from interfaces.features import FeatureExtractor, FeatureSettings, keypoint_arrays
 from interfaces.frames import RelativePose
+from interfaces.images import to_gray
 from interfaces.messages import CameraCalibration
 from interfaces.reference_model import (
     DepthSource,
@@ -157,7 +158,7 @@ def teach_with_depth(image: UInt8Image, mask: UInt8Image, depth_m: FloatArray,
     sigma = np.sqrt(settings.depth_scale_m**2 / 12.0 + (settings.depth_noise_per_m2 * depths**2) ** 2)
     details = {"depth_scale_m": settings.depth_scale_m, "depth_noise_per_m2": settings.depth_noise_per_m2}
     return _finish(candidates, depths, sigma, calibration, settings, depth_source, model_id, name,
-                   {**(provenance or {}), **details})
+                   {**(provenance or {}), **details}, image, mask)
 
 
 def teach_two_view(image_goal: UInt8Image, image_back: UInt8Image, mask: UInt8Image,
@@ -229,7 +230,7 @@ def teach_two_view(image_goal: UInt8Image, image_back: UInt8Image, mask: UInt8Im
                "baseline_m": math.hypot(motion.t_x, motion.t_y), "pixel_sigma": settings.pixel_sigma,
                "second_view_keypoints": matches.keypoints_detected, "second_view_matches": len(matches)}
     return _finish(candidates, depths, sigma, calibration, settings, DepthSource.TWO_VIEW, model_id, name,
-                   {**(provenance or {}), **details})
+                   {**(provenance or {}), **details}, image_goal, mask)
 
 
 def _motion_seen(reference_xy: FloatArray, second_xy: FloatArray, camera: Any, odometry: RelativePose,
@@ -365,7 +366,7 @@ def _plane_homography_px(depth: float, motion: RelativePose, calibration: Camera
 
 def _finish(candidates: Candidates, depths: FloatArray, sigma: FloatArray, calibration: CameraCalibration,
             settings: TeachSettings, depth_source: DepthSource, model_id: str | None, name: str,
-            provenance: dict[str, Any]) -> ReferenceModel:
+            provenance: dict[str, Any], image: UInt8Image, mask: UInt8Image) -> ReferenceModel:
     candidates.drop((depths < settings.min_depth_m) | (depths > settings.max_depth_m),
                     DropReason.DEPTH_OUT_OF_RANGE)
     candidates.drop(np.abs(candidates.pixels[:, 1] - calibration.cy) < settings.min_abs_y_px,
@@ -387,7 +388,8 @@ def _finish(candidates: Candidates, depths: FloatArray, sigma: FloatArray, calib
         depth_sigma=sigma[kept].astype(np.float64), descriptors=descriptors,
         keypoint_size=candidates.size[kept], keypoint_angle=candidates.angle[kept],
         keypoint_response=candidates.response[kept], keypoint_octave=candidates.octave[kept],
-        selection=selection, depth_source=depth_source, provenance=provenance, created_utc=utc_now())
+        selection=selection, depth_source=depth_source, provenance=provenance, created_utc=utc_now(),
+        reference_image=to_gray(image), reference_mask=np.where(mask > 0, 255, 0).astype(np.uint8))
 
 
 def _check_image(image: UInt8Image, calibration: CameraCalibration, what: str) -> None:
