@@ -8,6 +8,7 @@ import pytest
 from components.matcher import synthetic
 from components.matcher.core import FeatureMatcher, MatcherSettings, Verification, group_same_points
 from components.matcher.geometry import sampson_distance_px, verify_planar_motion
+from components.matcher.subpixel import AlignmentSettings
 from components.matcher.teach.core import TeachSettings, teach_with_depth
 from interfaces.calibration_file import calibration_message, pinhole_camera
 from interfaces.features import (
@@ -66,8 +67,11 @@ def test_matches_are_true_correspondences(model: ReferenceModel, pose: RelativeP
 def test_verification_removes_wrong_matches(model: ReferenceModel) -> None:
     pose = POSES[1]
     view = synthetic.render_view(SCENE, pose, INTRINSICS, noise_sigma=1.0, seed=7)
-    unverified = FeatureMatcher.for_model(model, MatcherSettings(verification=Verification.NONE)).match(view.image, CAMERA)
-    verified = FeatureMatcher.for_model(model).match(view.image, CAMERA)
+    # Alignment off: it rejects wrong matches too (they have no patch to fit), and this is the verification's test.
+    off = AlignmentSettings(enabled=False)
+    unverified = FeatureMatcher.for_model(model, MatcherSettings(verification=Verification.NONE), off).match(
+        view.image, CAMERA)
+    verified = FeatureMatcher.for_model(model, alignment=off).match(view.image, CAMERA)
     assert (_errors(model, verified, pose) > 5).sum() < (_errors(model, unverified, pose) > 5).sum()
     assert (_errors(model, verified, pose) > 5).sum() <= 3
 

@@ -13,6 +13,7 @@ import pytest
 
 from components.matcher import synthetic
 from components.matcher.core import FeatureMatcher, MatchMode, MatchResult
+from components.matcher.subpixel import AlignmentSettings
 from components.matcher.teach.core import TeachSettings, teach_with_depth
 from components.matcher.tracking import TrackingMatcher, TrackingSettings, apply_gain_stretch, spread_subset
 from interfaces.calibration_file import calibration_message, pinhole_camera
@@ -142,7 +143,8 @@ def test_a_verdict_from_the_thread_drops_and_updates_exactly_what_the_check_in_t
     shifted[::3] = True
     tracks = tracks.moved_to(tracks.pixels + np.where(shifted[:, None], [4.0, 3.0], 0.0))
     gray = tracker._preprocess(images[0])  # noqa: SLF001
-    in_frame = tracker._check_descriptors(tracks, gray)  # noqa: SLF001
+    # The same turn as the thread's will be: the same third of the tracks aligned.
+    in_frame = tracker._checked(tracks, gray, turn=tracker._checks + 1)  # noqa: SLF001
     tracker._tracks = tracks  # noqa: SLF001
     tracker._submit_check(tracks, gray)  # noqa: SLF001
     tracker._apply_verdict()  # noqa: SLF001
@@ -150,6 +152,7 @@ def test_a_verdict_from_the_thread_drops_and_updates_exactly_what_the_check_in_t
     assert applied is not None and 0 < len(applied) < len(tracks)
     assert np.array_equal(applied.reference_indices, in_frame.reference_indices)
     assert np.array_equal(applied.distance, in_frame.distance)
+    assert np.array_equal(applied.pixels, in_frame.pixels)  # aligned onto their taught patches alike
     assert not np.array_equal(applied.distance, tracks.subset(np.isin(tracks.reference_indices,
                                                                       applied.reference_indices)).distance)
     tracker.close()
@@ -335,26 +338,32 @@ def test_at_the_taught_view_reanchored_tracks_are_as_exact_as_detection(model) -
     them where detection finds their points, which at the taught view is the taught pixel itself."""
     goal = synthetic.render_view(SCENE, intrinsics=INTRINSICS, noise_sigma=1.0, seed=1).image  # taught from it
     poses = approach(20, end=np.zeros(3))
-    # No top-up: every match at the goal is a track followed from afar, until re-anchoring.
-    tracker = TrackingMatcher(FeatureMatcher.for_model(model),
-                              TrackingSettings(reanchor_frames=4, reanchor_in_background=False, top_up_below=0.0))
-    for k, pose in enumerate(poses[:-1]):
-        tracker.match(view(pose, 300 + k), CAMERA)
-    results = [tracker.match(goal, CAMERA) for _ in range(8)]
-    assert all(r.mode is not MatchMode.FULL for r in results)
-    merged = [k for k, r in enumerate(results) if r.reanchored]
-    assert merged
-    after = results[merged[0]]
-    # Independent truth: the projection of each model point at the goal pose.
-    errors = errors_px(model, after, RelativePose(0.0, 0.0, 0.0))
-    detected = FeatureMatcher.for_model(model).match(goal, CAMERA)
-    detected_errors = errors_px(model, detected, RelativePose(0.0, 0.0, 0.0))
-    before = errors_px(model, results[0], RelativePose(0.0, 0.0, 0.0))
-    print(f"before re-anchoring p50 {np.median(before):.3f} px, after {np.median(errors):.3f}, "
-          f"detection {np.median(detected_errors):.3f}")
-    assert not results[0].reanchored and np.median(before) > 0.3  # the followed tracks' own error
-    assert np.median(errors) <= np.median(detected_errors) + 0.02
-    assert np.percentile(errors, 90) <= np.percentile(detected_errors, 90) + 0.05
+    at_goal = RelativePose(0.0, 0.0, 0.0)
+    medians = {}
+    for alignment in (AlignmentSettings(enabled=False), AlignmentSettings()):
+        # No top-up: every match at the goal is a track followed from afar, until re-anchoring.
+        tracker = TrackingMatcher(FeatureMatcher.for_model(model, alignment=alignment),
+                                  TrackingSettings(reanchor_frames=4, reanchor_in_background=False, top_up_below=0.0))
+        for k, pose in enumerate(poses[:-1]):
+            tracker.match(view(pose, 300 + k), CAMERA)
+        results = [tracker.match(goal, CAMERA) for _ in range(8)]
+        assert all(r.mode is not MatchMode.FULL for r in results)
+        merged = [k for k, r in enumerate(results) if r.reanchored]
+        assert merged
+        after = results[merged[0]]
+        # Independent truth: the projection of each model point at the goal pose.
+        errors = errors_px(model, after, at_goal)
+        detected = FeatureMatcher.for_model(model, alignment=alignment).match(goal, CAMERA)
+        detected_errors = errors_px(model, detected, at_goal)
+        before = errors_px(model, results[0], at_goal)
+        print(f"alignment {alignment.enabled}: before re-anchoring p50 {np.median(before):.3f} px, after "
+              f"{np.median(errors):.3f}, detection {np.median(detected_errors):.3f}")
+        assert not results[0].reanchored
+        assert np.median(errors) <= np.median(detected_errors) + 0.02
+        assert np.percentile(errors, 90) <= np.percentile(detected_errors, 90) + 0.05
+        medians[alignment.enabled] = np.median(before)
+    # Followed without alignment, the tracks carry the flow's steps; aligned on every check they do not.
+    assert medians[False] > 0.3 and medians[True] < 0.5 * medians[False]
 
 
 def test_a_reanchoring_whose_points_are_all_lost_on_the_way_leaves_the_tracks_as_they_are(model, trajectory) -> None:  # noqa: ANN001

@@ -62,7 +62,7 @@ def compare_on_recording(path: Path) -> dict[str, Any]:
         estimator_config = load_toml_config(config_dir / "estimator.toml", EstimatorConfig)
         matcher_config = load_toml_config(config_dir / "matcher.toml", MatcherConfig)
         model = load_model(config_dir / Path(estimator_config.model).name)
-    matcher = FeatureMatcher.for_model(model, matcher_config.matcher)
+    matcher = FeatureMatcher.for_model(model, matcher_config.matcher, matcher_config.alignment)
     estimator = PoseEstimator(model, estimator_config)
 
     # First pass: what the loop estimated, and the truths (small); the images are read in the second.

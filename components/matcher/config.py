@@ -13,6 +13,7 @@ from typing import Annotated, Literal
 import msgspec
 
 from components.matcher.core import MatcherSettings
+from components.matcher.subpixel import AlignmentSettings
 from components.matcher.tracking import TrackingSettings
 from interfaces.config import RobotId, load_toml_config
 
@@ -37,6 +38,7 @@ class MatcherConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     opencv_threads: Annotated[int, msgspec.Meta(ge=0, le=64)] = 1
     matcher: MatcherSettings = msgspec.field(default_factory=MatcherSettings)
     tracking: TrackingSettings = msgspec.field(default_factory=TrackingSettings)
+    alignment: AlignmentSettings = msgspec.field(default_factory=AlignmentSettings)
 
 
 def load_matcher_config(path: str | os.PathLike[str]) -> tuple[MatcherConfig, Path]:

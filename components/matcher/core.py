@@ -9,7 +9,10 @@ Per frame:
 3. geometric verification: RANSAC on the planar-motion epipolar constraint
    (geometry.py; the true geometry of the problem), or a fundamental matrix,
    or none;
-4. the survivors' reference indices, query pixels and normalised coordinates
+4. when the model holds its reference image, each survivor moved onto its taught patch
+   (subpixel.py: a detector's pixel is 0.6-0.8 px off, an aligned one 0.05-0.1 px); those that
+   cannot be aligned are left out, unless too few would remain;
+5. the survivors' reference indices, query pixels and normalised coordinates
    (x, y) = (Y/X, Z/X) (paper eq. (feature1), distortion removed with the live
    calibration), and `lost` when fewer than `min_matches` survive.
 
@@ -29,6 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from components.matcher.geometry import verify_fundamental, verify_planar_motion
+from components.matcher.subpixel import AlignmentSettings, PatchAligner
 from interfaces.features import FeatureExtractor, FeatureSettings, keypoint_arrays
 from interfaces.messages import FeatureCorrespondences, Image
 from interfaces.reference_model import ReferenceModel
@@ -78,12 +82,18 @@ class ReferenceFeatures:
     pixels: FloatArray
     normalized: FloatArray
     feature: FeatureSettings
+    # The reference image (grey, as taught) and each feature's depth: what aligning needs (subpixel.py).
+    image: npt.NDArray[np.uint8] | None = None
+    depths: FloatArray | None = None
+    mask: npt.NDArray[np.uint8] | None = None  # the object's region in the image (non-zero)
 
     def __post_init__(self) -> None:
         n = len(self.descriptors)
         if self.pixels.shape != (n, 2) or self.normalized.shape != (n, 2):
             raise ValueError(f"reference arrays disagree: {n} descriptors, pixels {self.pixels.shape}, "
                              f"normalized {self.normalized.shape}")
+        if (self.image is None) != (self.depths is None) or (self.depths is not None and self.depths.shape != (n,)):
+            raise ValueError("a reference image needs a depth per feature, and the reverse")
         if self.descriptors.dtype != self.feature.descriptor_dtype:
             raise ValueError(f"{self.feature.type.value} descriptors must be "
                              f"{np.dtype(self.feature.descriptor_dtype).name}, got {self.descriptors.dtype}")
@@ -115,6 +125,7 @@ class MatchResult:
     keypoint_angle: npt.NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))
     keypoint_octave: npt.NDArray[np.int32] = field(default_factory=lambda: np.zeros(0, np.int32))
     tracked: int = 0  # how many of the matches were followed from the previous frame
+    aligned: int = 0  # how many were moved onto their taught patches (subpixel.py)
     reanchored: bool = False  # a background full matching was merged into the tracks before this frame
 
     def __len__(self) -> int:
@@ -140,11 +151,13 @@ def correspondences_message(result: MatchResult, model: ReferenceModel, image: I
 class FeatureMatcher:
     """Matches query images against one reference; keep one per model and reuse it."""
 
-    def __init__(self, reference: ReferenceFeatures, settings: MatcherSettings = MatcherSettings()) -> None:
+    def __init__(self, reference: ReferenceFeatures, settings: MatcherSettings = MatcherSettings(),
+                 alignment: AlignmentSettings = AlignmentSettings()) -> None:
         import cv2
 
         self.reference = reference
         self.settings = settings
+        self.alignment = alignment
         query_features = reference.feature
         if settings.max_features:
             query_features = query_features.with_max_features(settings.max_features)
@@ -152,18 +165,31 @@ class FeatureMatcher:
         norm = cv2.NORM_HAMMING if reference.feature.binary else cv2.NORM_L2
         self._matcher = cv2.BFMatcher(norm, crossCheck=False)
         self._point_of = group_same_points(reference.pixels, settings.same_point_radius_px)
+        self.aligner = None
+        if alignment.enabled and reference.image is not None and reference.depths is not None:
+            self.aligner = PatchAligner(self.extractor.preprocess(reference.image), reference.pixels,
+                                        reference.depths, alignment, reference.mask)
 
     @classmethod
-    def for_model(cls, model: Any, settings: MatcherSettings = MatcherSettings()) -> FeatureMatcher:
+    def for_model(cls, model: Any, settings: MatcherSettings = MatcherSettings(),
+                  alignment: AlignmentSettings = AlignmentSettings()) -> FeatureMatcher:
         """A matcher for a ReferenceModel (interfaces/reference_model.py)."""
-        return cls(ReferenceFeatures(model.descriptors, model.pixels, model.normalized, model.feature), settings)
+        image = model.reference_image
+        return cls(ReferenceFeatures(model.descriptors, model.pixels, model.normalized, model.feature, image,
+                                     model.depths if image is not None else None, model.reference_mask),
+                   settings, alignment)
+
+    def twin(self) -> FeatureMatcher:
+        """Another matcher of the same reference and settings (for another thread: OpenCV's objects are not shared)."""
+        return FeatureMatcher(self.reference, self.settings, self.alignment)
 
     def match(self, image: npt.NDArray[Any], camera: Any) -> MatchResult:
         """Match one query image; `camera` is its PinholeCamera (interfaces/camera_model.py)."""
         from interfaces.camera_model import normalize_pixels
 
         start = time.perf_counter()
-        keypoints, descriptors = self.extractor.detect_and_compute(image)
+        gray = self.extractor.preprocess(image)
+        keypoints, descriptors = self.extractor.detect_and_compute_preprocessed(gray)
         detected = time.perf_counter()
         arrays = keypoint_arrays(keypoints, self.extractor.settings, image.shape)
         query_px = arrays["pixels"]
@@ -173,14 +199,26 @@ class FeatureMatcher:
         normalized = normalize_pixels(camera, pixels) if len(pixels) else np.zeros((0, 2))
         keep, verified = self.verify(reference_idx, pixels, normalized, camera)
         done = time.perf_counter()
-        count = int(keep.sum())
+        chosen = np.flatnonzero(keep)
+        pixels, normalized = pixels[chosen], normalized[chosen]
+        aligned = 0
+        if self.aligner is not None and len(chosen):
+            alignment = self.aligner.align(gray, reference_idx[chosen], pixels)
+            aligned = int(alignment.aligned.sum())
+            kept = alignment.kept(self.settings.min_matches, self.alignment.min_aligned_fraction)
+            chosen, pixels = chosen[kept], alignment.pixels[kept]
+            normalized = normalize_pixels(camera, pixels)
+        aligned_at = time.perf_counter()
+        count = len(chosen)
+        query = query_idx[chosen]
         return MatchResult(
-            reference_indices=reference_idx[keep].astype(np.int64), pixels=pixels[keep],
-            normalized=normalized[keep], distances=distances[keep], keypoints_detected=len(keypoints),
+            reference_indices=reference_idx[chosen].astype(np.int64), pixels=pixels,
+            normalized=normalized, distances=distances[chosen], keypoints_detected=len(keypoints),
             tentative=len(query_idx), verified=verified, lost=count < self.settings.min_matches,
-            timings_s={"detect": detected - start, "match": matched - detected, "verify": done - matched},
-            keypoint_size=arrays["size"][query_idx][keep], keypoint_angle=arrays["angle"][query_idx][keep],
-            keypoint_octave=arrays["octave"][query_idx][keep])
+            timings_s={"detect": detected - start, "match": matched - detected, "verify": done - matched,
+                       "align": aligned_at - done},
+            keypoint_size=arrays["size"][query], keypoint_angle=arrays["angle"][query],
+            keypoint_octave=arrays["octave"][query], aligned=aligned)
 
     def _tentative(self, descriptors: npt.NDArray[Any]
                    ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], FloatArray]:

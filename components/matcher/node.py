@@ -58,7 +58,7 @@ def run_matcher(config: MatcherConfig, base_dir: Path, settings: ZenohSettings |
     # holder to let go, which CPython asks for after the switch interval (5 ms by default: a tracked
     # frame's whole budget). 1 ms bounds that wait at a cost of a few more switches.
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-    matcher = TrackingMatcher(FeatureMatcher.for_model(model, config.matcher), config.tracking)
+    matcher = TrackingMatcher(FeatureMatcher.for_model(model, config.matcher, config.alignment), config.tracking)
     try:
         return _serve(matcher, model, config, settings)
     finally:

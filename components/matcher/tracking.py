@@ -119,6 +119,10 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     describe_in_background: the check of frame k's tracks runs in a thread while frame k is published,
         and its verdict is applied as frame k+1 begins (waiting for it if it is not done: the same tracks
         go, one frame later); False: in frame k, before its verification.
+    align_every: each check aligns the tracks of every this-many-th model point onto their taught
+        patches (subpixel.py), in turn by model index, so each track is put back on its point every
+        align_every × describe_every tracked frames; between, Lucas–Kanade carries the sub-pixel position
+        (1: all at every check, at five times the cost; at 3 the matcher took 31.6 % of a core in bench pipeline, at 5 29 %).
     """
 
     enabled: bool = True
@@ -148,6 +152,7 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     missed_agreement_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.5
     describe_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 3
     describe_in_background: bool = True
+    align_every: Annotated[int, msgspec.Meta(ge=1, le=100)] = 5
 
 
 @dataclass(frozen=True)
@@ -248,7 +253,7 @@ class TrackingMatcher:
         # motion, so it starts the verification when it still explains them (geometry.verify_planar_motion).
         self._motion_model: FloatArray | None = None
         # Re-anchoring: its own matcher (OpenCV objects are not shared across threads), one worker.
-        self._reanchor_matcher = FeatureMatcher(matcher.reference, matcher.settings)
+        self._reanchor_matcher = matcher.twin()
         self._executor: ThreadPoolExecutor | None = None
         self._job: _ReanchorJob | None = None
         # The descriptor check off the frame's path: its own describer (not shared across threads).
@@ -257,6 +262,7 @@ class TrackingMatcher:
         self._describe_executor: ThreadPoolExecutor | None = None
         self._verdict: Future[tuple[Tracks, Tracks]] | tuple[Tracks, Tracks] | None = None
         self._check_merged = False  # a re-anchoring's tracks merged unchecked: this frame's check is due
+        self._checks = 0  # the checks so far: whose turn it is to be aligned (align_every)
 
     def reset(self) -> None:
         """Forget the tracks: the next frame is matched in full."""
@@ -281,7 +287,7 @@ class TrackingMatcher:
                       np.full(n, 31.0, np.float32), np.zeros(n, np.float32), np.zeros(n, np.int32), np.zeros(n),
                       np.zeros(n), np.zeros(n, np.int32))
         followed = self._follow(grid, gray, gray)
-        self._check_descriptors(followed, gray)
+        self._checked(followed, gray)
         if self._background_describer is not None:
             self._submit_check(followed, gray)
             self._collect_verdict()
@@ -360,7 +366,7 @@ class TrackingMatcher:
         describe_now = self._tracked_frames % settings.describe_every == 0 or self._check_merged
         self._check_merged = False
         if describe_now and self._background_describer is None:
-            tracks = self._check_descriptors(tracks, gray)
+            tracks = self._checked(tracks, gray)
         described = time.perf_counter()
         if len(tracks) < settings.min_tracks:
             return None  # too few followed: full matching reacquires (a top-up only fills gaps)
@@ -370,7 +376,7 @@ class TrackingMatcher:
         if len(tracks) < settings.top_up_below * self._full_count:
             extra, detected = self._detect_uncovered(tracks, gray)
             if len(extra):
-                tracks = Tracks.concatenate(tracks, self._capped(extra, self._room(len(tracks))))
+                tracks = self._with_aligned(tracks, self._capped(extra, self._room(len(tracks))), gray)
                 topped_up = True
         searched = time.perf_counter()
         if len(tracks) < settings.min_tracks:
@@ -455,7 +461,7 @@ class TrackingMatcher:
         if job.gray is not self._previous:
             anchored = self._follow(anchored, job.gray, self._previous)
             if self._background_describer is None:
-                anchored = self._check_descriptors(anchored, self._previous)
+                anchored = self._checked(anchored, self._previous)
             else:  # checked in the thread with this frame's output (_track), off the frame's path
                 self._check_merged = True
         if len(anchored) < self.settings.min_tracks:
@@ -553,6 +559,38 @@ class TrackingMatcher:
             (forward[:, 1] <= y1 - 2)
         return tracks.subset(keep).moved_to(forward[keep])
 
+    def _checked(self, tracks: Tracks, gray: npt.NDArray[np.uint8], describer: FeatureExtractor | None = None,
+                 turn: int | None = None) -> Tracks:
+        """The descriptor check, then the survivors whose turn it is (align_every) aligned onto their taught
+        patches (subpixel.py): Lucas–Kanade follows a pixel, not the point, so a track would keep the offset
+        it was found with and gather more; alignment puts it back on its point. `turn`: the check's number
+        (given when the check runs in a thread; else the next)."""
+        if turn is None:
+            turn = self._next_turn()
+        tracks = self._check_descriptors(tracks, gray, describer)
+        aligner = self.matcher.aligner
+        if aligner is None or len(tracks) == 0:
+            return tracks
+        due = (tracks.reference_indices + turn) % self.settings.align_every == 0
+        alignment = aligner.align(gray, tracks.reference_indices, tracks.pixels, only=due)
+        kept = alignment.kept(self.matcher.settings.min_matches, self.matcher.alignment.min_aligned_fraction)
+        return tracks.moved_to(alignment.pixels).subset(kept)
+
+    def _next_turn(self) -> int:
+        self._checks += 1
+        return self._checks
+
+    def _with_aligned(self, tracks: Tracks, extra: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
+        """The tracks and beside them the new ones aligned onto their taught patches, those that would not align
+        left out (a top-up's detection matches what covers the object too: such a match has no patch to fit)."""
+        combined = Tracks.concatenate(tracks, extra)
+        aligner = self.matcher.aligner
+        if aligner is None or len(extra) == 0:
+            return combined
+        new = np.arange(len(combined)) >= len(tracks)
+        alignment = aligner.align(gray, combined.reference_indices, combined.pixels, only=new)
+        return combined.moved_to(alignment.pixels).subset(~new | alignment.aligned)
+
     def _check_descriptors(self, tracks: Tracks, gray: npt.NDArray[np.uint8],
                            describer: FeatureExtractor | None = None) -> Tracks:
         """Describe each track at its new pixel (no detection); keep those that still look like their model point.
@@ -596,8 +634,9 @@ class TrackingMatcher:
         if self._describe_executor is None:
             self._describe_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="matcher-describe",
                                                          initializer=_yield_to_the_frames)
+        turn = self._next_turn()
         self._verdict = self._describe_executor.submit(
-            lambda: (tracks, self._check_descriptors(tracks, gray, self._background_describer)))
+            lambda: (tracks, self._checked(tracks, gray, self._background_describer, turn)))
 
     def _collect_verdict(self) -> tuple[Tracks, Tracks] | None:
         """(the tracks checked, those that passed) of the check under way, waiting for it; None if none."""
