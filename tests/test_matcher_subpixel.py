@@ -155,3 +155,17 @@ def test_the_matcher_aligns_its_matches_on_a_rendered_view() -> None:
         assert (result.aligned == 0) == (name == "detector")
     assert np.median(errors["aligned"]) < 0.5 * np.median(errors["detector"])
     assert np.median(errors["aligned"]) < 0.3
+
+
+def test_the_documented_defaults_are_the_defaults() -> None:
+    # A run writes only robot_id, model and stamp_clock (closed_loop/run.py): every other key is the
+    # Structs' own default, so default.toml, which documents them, must say the same.
+    from pathlib import Path
+
+    from components.matcher.config import MatcherConfig, load_matcher_config
+
+    documented, _ = load_matcher_config(Path(__file__).parents[1] / "components/matcher/default.toml")
+    defaults = MatcherConfig()
+    assert documented.matcher == defaults.matcher
+    assert documented.tracking == defaults.tracking
+    assert documented.alignment == defaults.alignment

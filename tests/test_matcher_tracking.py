@@ -135,7 +135,8 @@ def test_a_track_pushed_off_its_point_is_dropped_not_followed(model, trajectory,
 def test_a_verdict_from_the_thread_drops_and_updates_exactly_what_the_check_in_the_frame_would(
         model, trajectory) -> None:  # noqa: ANN001
     poses, images = trajectory
-    tracker = TrackingMatcher(FeatureMatcher.for_model(model))
+    # align_every: the check aligns some of the tracks too, and the thread must align the same ones.
+    tracker = TrackingMatcher(FeatureMatcher.for_model(model), TrackingSettings(align_every=2))
     tracker.match(images[0], CAMERA)
     tracks = tracker._tracks  # noqa: SLF001 - the state the verdict applies to
     assert tracks is not None and len(tracks) > 20
@@ -153,6 +154,9 @@ def test_a_verdict_from_the_thread_drops_and_updates_exactly_what_the_check_in_t
     assert np.array_equal(applied.reference_indices, in_frame.reference_indices)
     assert np.array_equal(applied.distance, in_frame.distance)
     assert np.array_equal(applied.pixels, in_frame.pixels)  # aligned onto their taught patches alike
+    before = tracks.subset(np.isin(tracks.reference_indices, applied.reference_indices))
+    assert np.array_equal(before.reference_indices, applied.reference_indices)
+    assert np.any(np.linalg.norm(applied.pixels - before.pixels, axis=1) > 0.01)  # some were aligned
     assert not np.array_equal(applied.distance, tracks.subset(np.isin(tracks.reference_indices,
                                                                       applied.reference_indices)).distance)
     tracker.close()
@@ -325,11 +329,13 @@ def test_capped_tracks_stay_within_the_cap_spread_over_the_object_and_true(model
             continue
         assert len(result) <= cap and len(result) >= 30
         assert np.mean(errors_px(model, result, pose) < 3.0) >= 0.95
-        # The subset covers the object as full matching's matches do, not one corner of it.
+        # The subset covers the object as full matching's matches do, not one corner of it (one corner: ~0.3).
+        # Measured on these frames: 0.80-1.04 of full matching's extent with alignment, 0.93-1.11 without
+        # (the 40 are chosen from a re-anchoring's aligned matches, which lose a few points at the outline).
         def extent(pixels: np.ndarray) -> np.ndarray:
             return np.percentile(pixels, 90, axis=0) - np.percentile(pixels, 10, axis=0)
 
-        assert np.all(extent(result.pixels) >= 0.8 * extent(reference.pixels)), \
+        assert np.all(extent(result.pixels) >= 0.75 * extent(reference.pixels)), \
             (k, extent(result.pixels), extent(reference.pixels))
 
 

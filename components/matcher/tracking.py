@@ -121,8 +121,10 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         go, one frame later); False: in frame k, before its verification.
     align_every: each check aligns the tracks of every this-many-th model point onto their taught
         patches (subpixel.py), in turn by model index, so each track is put back on its point every
-        align_every × describe_every tracked frames; between, Lucas–Kanade carries the sub-pixel position
-        (1: all at every check, at five times the cost; at 3 the matcher took 31.6 % of a core in bench pipeline, at 5 29 %).
+        align_every × describe_every tracked frames as well as at every re-anchoring (whose full matching
+        aligns its matches); 0 (default): only there. In bench pipeline (start_far) the estimate's error
+        p50 / p99 was 0.14–0.37 / 1.0 mm with 0, 0.10–0.16 / 0.6–0.75 mm with 5, and 0.8–1.3 / 2.1–2.9 mm
+        with no alignment at all, while 5 cost about twice what 0 costs (4–10 against 2–4 % of a core).
     """
 
     enabled: bool = True
@@ -152,7 +154,7 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     missed_agreement_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.5
     describe_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 3
     describe_in_background: bool = True
-    align_every: Annotated[int, msgspec.Meta(ge=1, le=100)] = 5
+    align_every: Annotated[int, msgspec.Meta(ge=0, le=100)] = 0
 
 
 @dataclass(frozen=True)
@@ -569,7 +571,7 @@ class TrackingMatcher:
             turn = self._next_turn()
         tracks = self._check_descriptors(tracks, gray, describer)
         aligner = self.matcher.aligner
-        if aligner is None or len(tracks) == 0:
+        if aligner is None or len(tracks) == 0 or self.settings.align_every == 0:
             return tracks
         due = (tracks.reference_indices + turn) % self.settings.align_every == 0
         alignment = aligner.align(gray, tracks.reference_indices, tracks.pixels, only=due)
