@@ -169,3 +169,52 @@ def test_the_documented_defaults_are_the_defaults() -> None:
     assert documented.matcher == defaults.matcher
     assert documented.tracking == defaults.tracking
     assert documented.alignment == defaults.alignment
+
+
+def test_on_the_outline_only_the_object_is_fitted(warped) -> None:  # noqa: ANN001
+    # The object is the reference's left part; in the query, what lies behind its right edge is
+    # another texture (the background moved). A patch straddling the edge fits on the object's pixels
+    # alone with the taught mask; without it, the background pulls it or fails it.
+    reference, query, points, truth = warped
+    linear = np.array([[0.55, 0.06], [-0.05, 0.50]])
+    offset = np.array([150.0, 110.0])
+    mask = np.zeros_like(reference)
+    mask[:, :330] = 255
+    # Where the query sees reference x ≥ 330: replaced by another texture.
+    grid_y, grid_x = np.mgrid[0:480, 0:640].astype(np.float64)
+    source = np.linalg.solve(linear, np.stack((grid_x - offset[0], grid_y - offset[1])).reshape(2, -1))
+    behind = (source[0] >= 330).reshape(480, 640)
+    query = np.where(behind, _texture(77), query)
+    rng = np.random.default_rng(8)
+    edge = np.column_stack((rng.uniform(318, 327, 60), rng.uniform(100, 380, 60)))
+    inner = rng.uniform([100, 100], [280, 380], (60, 2))
+    taught = np.concatenate((edge, inner))
+    true = taught @ linear.T + offset
+    found = true + rng.uniform(-0.8, 0.8, true.shape)
+    errors = {}
+    for name, given in (("mask", mask), ("none", None)):
+        aligner = PatchAligner(reference, taught, np.full(len(taught), 2.0), reference_mask=given)
+        result = aligner.align(query, np.arange(len(taught)), found)
+        error = np.linalg.norm(result.pixels - true, axis=1)
+        errors[name] = np.where(result.aligned, error, np.inf)[:60]  # the edge points; unaligned: inf
+    good = {name: int((e < 0.15).sum()) for name, e in errors.items()}
+    assert good["mask"] >= 45, good  # of 60 straddling the edge (56 with the mask, 25 without, here)
+    assert good["mask"] >= good["none"] + 15, good
+
+
+def test_what_is_kept_when_some_would_not_align() -> None:
+    from components.matcher.subpixel import Alignment
+
+    def alignment(aligned: list[bool], attempted: list[bool]) -> Alignment:
+        n = len(aligned)
+        return Alignment(np.zeros((n, 2)), np.array(aligned), np.zeros(n), np.zeros(n), np.array(attempted))
+
+    # Those it tried and could not align go, while enough remain...
+    kept = alignment([True] * 6 + [False] * 2, [True] * 8).kept(min_count=5, min_fraction=0.5)
+    assert kept.tolist() == [True] * 6 + [False] * 2
+    # ... those it did not try stay ...
+    kept = alignment([True, False, False, False], [True, True, False, False]).kept(min_count=3, min_fraction=0.5)
+    assert kept.tolist() == [True, False, True, True]
+    # ... and when too few of those tried aligned, or too few would remain, all are kept.
+    assert alignment([True, False, False, False], [True] * 4).kept(1, 0.5).all()
+    assert alignment([True] * 3 + [False], [True] * 4).kept(4, 0.5).all()
