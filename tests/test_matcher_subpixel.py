@@ -86,7 +86,6 @@ def test_aligned_matches_land_on_their_true_pixels(warped) -> None:  # noqa: ANN
     assert result.aligned.mean() > 0.95
     assert np.median(after[result.aligned]) < 0.05 and np.percentile(after[result.aligned], 95) < 0.15
     assert np.median(before) > 0.7
-    np.testing.assert_allclose(result.shift_px, np.linalg.norm(result.pixels - found, axis=1))
 
 
 def test_alignment_holds_through_a_change_of_exposure(warped) -> None:  # noqa: ANN001
@@ -110,7 +109,6 @@ def test_a_match_to_something_else_keeps_its_pixel(warped) -> None:  # noqa: ANN
     result = aligner.align(query, np.arange(len(points)), found)
     assert not result.aligned[0]
     np.testing.assert_array_equal(result.pixels[0], found[0])
-    assert result.shift_px[0] == 0.0
     clear = np.abs(truth - truth[0]).max(axis=1) > 20 + 10 + 4  # windows off the pasted square
     assert result.aligned[clear].mean() > 0.95
 
@@ -146,13 +144,14 @@ def test_the_matcher_aligns_its_matches_on_a_rendered_view() -> None:
     view = synthetic.render_view(scene, pose, intrinsics, noise_sigma=1.0, seed=7)
     errors = {}
     for name, settings in (("aligned", AlignmentSettings()), ("detector", AlignmentSettings(enabled=False))):
-        result = FeatureMatcher.for_model(model, alignment=settings).match(view.image, camera)
+        matcher = FeatureMatcher.for_model(model, alignment=settings)
+        assert (matcher.aligner is None) == (name == "detector")
+        result = matcher.match(view.image, camera)
         truth = synthetic.project(model.points()[result.reference_indices], pose, intrinsics)
         errors[name] = np.linalg.norm(truth - result.pixels, axis=1)
         assert not result.lost and len(result) >= 40
         np.testing.assert_allclose(result.normalized, (result.pixels - [calibration.cx, calibration.cy]) /
                                    [calibration.fx, calibration.fy])
-        assert (result.aligned == 0) == (name == "detector")
     assert np.median(errors["aligned"]) < 0.5 * np.median(errors["detector"])
     assert np.median(errors["aligned"]) < 0.3
 
@@ -207,7 +206,7 @@ def test_what_is_kept_when_some_would_not_align() -> None:
 
     def alignment(aligned: list[bool], attempted: list[bool]) -> Alignment:
         n = len(aligned)
-        return Alignment(np.zeros((n, 2)), np.array(aligned), np.zeros(n), np.zeros(n), np.array(attempted))
+        return Alignment(np.zeros((n, 2)), np.array(aligned), np.zeros(n), np.array(attempted))
 
     # Those it tried and could not align go, while enough remain...
     kept = alignment([True] * 6 + [False] * 2, [True] * 8).kept(min_count=5, min_fraction=0.5)

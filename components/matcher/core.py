@@ -125,7 +125,6 @@ class MatchResult:
     keypoint_angle: npt.NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))
     keypoint_octave: npt.NDArray[np.int32] = field(default_factory=lambda: np.zeros(0, np.int32))
     tracked: int = 0  # how many of the matches were followed from the previous frame
-    aligned: int = 0  # how many were moved onto their taught patches (subpixel.py)
     reanchored: bool = False  # a background full matching was merged into the tracks before this frame
 
     def __len__(self) -> int:
@@ -201,10 +200,8 @@ class FeatureMatcher:
         done = time.perf_counter()
         chosen = np.flatnonzero(keep)
         pixels, normalized = pixels[chosen], normalized[chosen]
-        aligned = 0
         if self.aligner is not None and len(chosen):
             alignment = self.aligner.align(gray, reference_idx[chosen], pixels)
-            aligned = int(alignment.aligned.sum())
             kept = alignment.kept(self.settings.min_matches, self.alignment.min_aligned_fraction)
             chosen, pixels = chosen[kept], alignment.pixels[kept]
             normalized = normalize_pixels(camera, pixels)
@@ -218,7 +215,7 @@ class FeatureMatcher:
             timings_s={"detect": detected - start, "match": matched - detected, "verify": done - matched,
                        "align": aligned_at - done},
             keypoint_size=arrays["size"][query], keypoint_angle=arrays["angle"][query],
-            keypoint_octave=arrays["octave"][query], aligned=aligned)
+            keypoint_octave=arrays["octave"][query])
 
     def _tentative(self, descriptors: npt.NDArray[Any]
                    ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], FloatArray]:

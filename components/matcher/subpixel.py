@@ -84,7 +84,6 @@ class AlignmentSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True)
 class Alignment:
     pixels: FloatArray  # (N, 2) the aligned pixels (the given ones where not aligned)
     aligned: npt.NDArray[np.bool_]  # (N,)
-    shift_px: FloatArray  # (N,) how far each moved
     residual: FloatArray  # (N,) the aligned patches' mean absolute difference (grey levels at contrast 40)
     attempted: npt.NDArray[np.bool_]  # (N,) those it tried to align (`only`)
 
@@ -139,7 +138,7 @@ class PatchAligner:
         residual = np.full(n, np.inf)
         chosen = np.ones(n, bool) if only is None else np.asarray(only, bool)
         if n < 3 or not self.settings.enabled or not chosen.any():
-            return Alignment(pixels.copy(), aligned, np.zeros(n), residual, np.zeros(n, bool))
+            return Alignment(pixels.copy(), aligned, residual, np.zeros(n, bool))
         reference = self._pixels[reference_indices]
         current = pixels.copy()
         rows = np.flatnonzero(chosen)
@@ -152,8 +151,7 @@ class PatchAligner:
                 break
             current[rows], aligned[rows], residual[rows] = self._step(
                 query_gray, reference[rows], pixels[rows], current[rows], maps)
-        shift = np.linalg.norm(current - pixels, axis=1)
-        return Alignment(current, aligned, shift, residual, chosen)
+        return Alignment(current, aligned, residual, chosen)
 
     def _step(self, query_gray: UInt8Image, reference: FloatArray, original: FloatArray, current: FloatArray,
               maps: FloatArray) -> tuple[FloatArray, npt.NDArray[np.bool_], FloatArray]:

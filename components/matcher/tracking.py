@@ -122,9 +122,10 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     align_every: each check aligns the tracks of every this-many-th model point onto their taught
         patches (subpixel.py), in turn by model index, so each track is put back on its point every
         align_every × describe_every tracked frames as well as at every re-anchoring (whose full matching
-        aligns its matches); 0 (default): only there. In bench pipeline (start_far) the estimate's error
-        p50 / p99 was 0.14–0.37 / 1.0 mm with 0, 0.10–0.16 / 0.6–0.75 mm with 5, and 0.8–1.3 / 2.1–2.9 mm
-        with no alignment at all, while 5 cost about twice what 0 costs (4–10 against 2–4 % of a core).
+        aligns its matches); 0 (default): only there. In `objservo bench pipeline` (start_far) the estimate's
+        error p50 / p99 was 0.14–0.37 / 0.97–1.05 mm with `--tracking align_every=100` (nearly 0; two runs),
+        0.10–0.16 / 0.62–0.78 mm with 5 (five runs) and 0.81–1.29 / 2.14–2.85 mm with alignment off, at
+        28.3–30.3 against 29.0–34.9 % of a core for the matcher (README.md, Pipeline latency).
     """
 
     enabled: bool = True
