@@ -104,13 +104,13 @@ def test_drift_does_not_accumulate_over_many_frames(model) -> None:  # noqa: ANN
     assert len(survivors) >= 5 and np.median(end_error) < 1.5
 
 
-@pytest.mark.parametrize("background", [True, False])
-def test_a_track_pushed_off_its_point_is_dropped_not_followed(model, trajectory, background) -> None:  # noqa: ANN001
+@pytest.mark.parametrize("between", [True, False])
+def test_a_track_pushed_off_its_point_is_dropped_not_followed(model, trajectory, between) -> None:  # noqa: ANN001
     """Optical flow follows whatever patch it is given; the check against the model point catches it
-    (in a thread, its verdict applied one frame later; or in the frame itself)."""
+    (between frames, its verdict applied from the frame after; or in the frame itself)."""
     poses, images = trajectory
     tracker = TrackingMatcher(FeatureMatcher.for_model(model),
-                              msgspec.structs.replace(TrackingSettings(), describe_in_background=background))
+                              msgspec.structs.replace(TrackingSettings(), checks_between_frames=between))
     tracker.match(images[0], CAMERA)
     tracks = tracker._tracks  # noqa: SLF001 - the state to corrupt
     assert tracks is not None
@@ -118,8 +118,8 @@ def test_a_track_pushed_off_its_point_is_dropped_not_followed(model, trajectory,
     shifted[::2] = True  # half of them 4 px off, as a drifting tracker would leave them
     tracker._tracks = tracks.moved_to(tracks.pixels + np.where(shifted[:, None], [4.0, 3.0], 0.0))  # noqa: SLF001
     # The descriptor check runs every describe_every-th tracked frame: by then (or the frame after, when
-    # it runs in a thread) they are gone.
-    every = tracker.settings.describe_every + int(background)
+    # it runs between frames) they are gone.
+    every = tracker.settings.describe_every + int(between)
     for k in range(1, every + 1):
         result = tracker.match(images[k], CAMERA)
         assert result.mode is not MatchMode.FULL
@@ -132,34 +132,41 @@ def test_a_track_pushed_off_its_point_is_dropped_not_followed(model, trajectory,
     assert np.mean(errors < 3.0) >= 0.95
 
 
-def test_a_verdict_from_the_thread_drops_and_updates_exactly_what_the_check_in_the_frame_would(
+def test_checks_between_frames_drop_and_update_exactly_what_the_check_in_the_frame_would(
         model, trajectory) -> None:  # noqa: ANN001
-    poses, images = trajectory
-    # align_every: the check aligns some of the tracks too, and the thread must align the same ones.
-    tracker = TrackingMatcher(FeatureMatcher.for_model(model), TrackingSettings(align_every=2))
+    """Frame k goes out before its checks; between frames they leave exactly the tracks the same check of
+    frame k's tracks in frame k's image leaves (align_every: the same ones aligned), and frame k+1 starts
+    from those."""
+    _, images = trajectory
+    settings = TrackingSettings(align_every=2, describe_every=1, forward_backward_every=1000, reanchor_frames=0)
+    tracker = TrackingMatcher(FeatureMatcher.for_model(model), settings)
     tracker.match(images[0], CAMERA)
-    tracks = tracker._tracks  # noqa: SLF001 - the state the verdict applies to
+    tracker.match(images[1], CAMERA)
+    tracker.between_frames()
+    tracks = tracker._tracks  # noqa: SLF001 - the state to corrupt
     assert tracks is not None and len(tracks) > 20
-    shifted = np.zeros(len(tracks), bool)
-    shifted[::3] = True
-    tracks = tracks.moved_to(tracks.pixels + np.where(shifted[:, None], [4.0, 3.0], 0.0))
-    gray = tracker._preprocess(images[0])  # noqa: SLF001
-    # The same turn as the thread's will be: the same third of the tracks aligned.
-    in_frame = tracker._checked(tracks, gray, turn=tracker._checks + 1)  # noqa: SLF001
-    tracker._tracks = tracks  # noqa: SLF001
-    tracker._submit_check(tracks, gray)  # noqa: SLF001
-    tracker._apply_verdict()  # noqa: SLF001
-    applied = tracker._tracks  # noqa: SLF001
-    assert applied is not None and 0 < len(applied) < len(tracks)
-    assert np.array_equal(applied.reference_indices, in_frame.reference_indices)
-    assert np.array_equal(applied.distance, in_frame.distance)
-    assert np.array_equal(applied.pixels, in_frame.pixels)  # aligned onto their taught patches alike
-    before = tracks.subset(np.isin(tracks.reference_indices, applied.reference_indices))
-    assert np.array_equal(before.reference_indices, applied.reference_indices)
-    assert np.any(np.linalg.norm(applied.pixels - before.pixels, axis=1) > 0.01)  # some were aligned
-    assert not np.array_equal(applied.distance, tracks.subset(np.isin(tracks.reference_indices,
-                                                                      applied.reference_indices)).distance)
-    tracker.close()
+    shifted = (np.arange(len(tracks)) % 3 == 0)[:, None]  # a third 1.5 px off: inside the verification's 2 px
+    tracker._tracks = tracks.moved_to(tracks.pixels + np.where(shifted, [1.2, 0.9], 0.0))  # noqa: SLF001
+    published = tracker.match(images[2], CAMERA)
+    out = tracker._tracks  # noqa: SLF001 - frame 2's tracks as published, unchecked
+    assert out is not None and len(published) == len(out)
+    # The same check, by hand, on a twin at the same turn.
+    twin = TrackingMatcher(FeatureMatcher.for_model(model), settings)
+    twin._checks = tracker._checks  # noqa: SLF001
+    expected = twin._checked(out, twin._preprocess(images[2]))  # noqa: SLF001
+    assert 0 < len(expected) < len(out)
+    assert tracker.between_frames()["check"] >= 0.0
+    assert tracker.between_frames() == {}  # once a frame
+    kept = tracker._tracks  # noqa: SLF001
+    assert kept is not None
+    np.testing.assert_array_equal(kept.reference_indices, expected.reference_indices)
+    np.testing.assert_array_equal(kept.distance, expected.distance)
+    np.testing.assert_array_equal(kept.pixels, expected.pixels)  # aligned alike
+    assert np.any(np.linalg.norm(kept.pixels - out.subset(np.isin(out.reference_indices,
+                                                                  kept.reference_indices)).pixels, axis=1) > 0.01)
+    # The next frame follows the checked tracks, not the published ones.
+    following = tracker.match(images[3], CAMERA)
+    assert set(following.reference_indices[:following.tracked].tolist()) <= set(kept.reference_indices.tolist())
 
 
 def occluded(image: np.ndarray, box: tuple[int, int, int, int], seed: int) -> np.ndarray:

@@ -306,10 +306,12 @@ MATCHER_STEPS = ("queued", "decode", "match", "publish")
 
 def matcher_time_split(before: dict[str, int], after: dict[str, int]) -> dict[str, float | None]:
     """Where the matcher's time went, mean ms a frame over the window (its status counters time_us:*):
-    waiting for its thread after Zenoh handed the image over, decoding it, matching, publishing."""
+    waiting for its thread after Zenoh handed the image over, decoding it, matching, publishing, and after
+    the frame was out the tracker's checks and merge (between.*, not in the frame's latency)."""
     frames = after.get("frames", 0) - before.get("frames", 0)
     # The matching's own steps (its timings: track, describe, top_up, verify; full matching's detect, ...).
-    substeps = sorted(key.removeprefix("time_us:") for key in after if key.startswith("time_us:match."))
+    substeps = sorted(key.removeprefix("time_us:") for key in after
+                      if key.startswith(("time_us:match.", "time_us:between.")))
     return {step: (None if frames <= 0 else
                    round((after.get(f"time_us:{step}", 0) - before.get(f"time_us:{step}", 0)) / frames / 1000, 2))
             for step in (*MATCHER_STEPS, *substeps)}
@@ -433,7 +435,11 @@ def format_markdown(result: dict[str, object]) -> str:
         text += (" In the matcher, mean ms a frame: " +
                  ", ".join(f"{step} {steps[step]:.2f}" for step in MATCHER_STEPS) + " (of which " +
                  ", ".join(f"{step.removeprefix('match.')} {value:.2f}" for step, value in steps.items()
-                           if step.startswith("match.") and value) + ").")
+                           if step.startswith("match.") and value) + ")")
+        between = {step.removeprefix("between."): value for step, value in steps.items()
+                   if step.startswith("between.") and value is not None}
+        text += ("; after the frame was published, " + ", ".join(f"{step} {value:.2f}" for step, value in
+                                                                 between.items()) + "." if between else ".")
     if errors.get("samples"):
         text += (f" Estimate error against ground truth: position p50 {errors['position_mm_p50']:.2f} mm, "
                  f"p99 {errors['position_mm_p99']:.2f} mm; heading p50 {errors['heading_deg_p50']:.3f}°, "

@@ -7,6 +7,8 @@ FeatureCorrespondences with header.source_stamp_ns = the image's source stamp
 (so latency is traceable to the camera frame) and `lost` set when too few
 matches survived (the survivors are still listed; `lost` is authoritative).
 Frames are skipped, counted, until a calibration of their size has arrived.
+Once a frame is published, the tracker's checks it did not wait for run
+(TrackingMatcher.between_frames), before the next frame is taken.
 """
 
 from __future__ import annotations
@@ -124,7 +126,11 @@ def _serve(matcher: TrackingMatcher, model: ReferenceModel, config: MatcherConfi
             for step, seconds in result.timings_s.items():
                 if step != "total":
                     node.count(f"time_us:match.{step}", int(seconds * 1e6))
-            node.count("time_us:publish", (time.monotonic_ns() - matched) // 1000)
+            published = time.monotonic_ns()
+            node.count("time_us:publish", (published - matched) // 1000)
+            # The checks and merge the frame did not wait for, while no frame is waiting (tracking.py).
+            for step, seconds in matcher.between_frames().items():
+                node.count(f"time_us:between.{step}", int(seconds * 1e6))
             node.count("frames")
             node.count(f"mode:{result.mode.value}")
             if result.reanchored:

@@ -13,8 +13,8 @@ costs a few milliseconds:
    dropped (the forward–backward check of Kalal et al., 2010: an occluded or
    ambiguous patch does not track both ways).  The backward pass costs as much
    as the forward one and, on the shipped scenes, drops 2 tracks in 10 000: by
-   default it runs with the descriptor check (step 2), and the verification
-   (step 3) guards every frame between.
+   default it runs with the descriptor check (step 2), between frames (below),
+   and the verification (step 3) guards every frame.
 2. **Check each track against its model point**, not against the previous
    frame: the point is described again at its tracked position (no detection:
    the descriptor is computed at that pixel with the size, angle and pyramid
@@ -24,9 +24,7 @@ costs a few milliseconds:
    drift cannot accumulate: every surviving track is tied to the model.  It
    runs on every `describe_every`-th tracked frame (ORB's pyramid over the
    tracks' region is most of a tracked frame's cost); between, the
-   verification guards every frame.  By default off the frame's path: frame
-   k's tracks are checked in a thread while frame k is published, and the
-   tracks that failed are dropped as frame k+1 begins.
+   verification guards every frame.
 3. **Verify** the tracks geometrically exactly as full matching does
    (planar-motion RANSAC against the model's normalised points, geometry.py).
 4. **Top up** when fewer than `top_up_below` × the tracks of the last full
@@ -47,6 +45,14 @@ costs a few milliseconds:
    putting it on its point, and it takes the detection's position (at the
    taught view detection finds the taught pixels exactly; a track keeps that,
    not the sum of its optical-flow steps).  No frame waits for it.
+
+**Between frames.**  By default (`checks_between_frames`) the checks of steps 1
+and 2 and a finished re-anchoring's merge run after a frame's result is out:
+`between_frames()`, which the node calls once it has published the frame (the
+next `match` calls it if nobody did).  Frame k is published without waiting for
+them; their verdict applies from frame k+1, which is where a check in a thread
+applied it before (that thread's Python steps then held the GIL while frame k
+was encoded and published).  Off, they run in frame k before its verification.
 
 At most `max_tracks` points are followed: when full matching, re-anchoring or
 a top-up finds more, a subset spread over the object is kept (spread_subset:
@@ -96,6 +102,9 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     forward_backward_px: a track must come back this close to where it started.
     forward_backward_every: the backward pass runs on every this-many-th tracked frame (1: every
         frame); with describe_every equal, on the same frames as the descriptor check.
+    checks_between_frames: the forward–backward and descriptor checks of frame k's tracks, and a finished
+        re-anchoring's merge, run after frame k is out (between_frames) and apply from frame k+1;
+        False: the checks in frame k, before its verification.
     max_descriptor_distance: a track's descriptor at its new position against its model
         point's (Hamming bits for ORB, L2 for SIFT); 0 turns the check off.
     descriptor_margin: ... and no more than this above the distance it had when it was
@@ -116,9 +125,6 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         are this close to where it found them, at the median (TrackingMatcher._with_missed).
     describe_every: the descriptor check (step 2) runs on every this-many-th tracked frame (1: every
         frame); between, the verification guards each frame.
-    describe_in_background: the check of frame k's tracks runs in a thread while frame k is published,
-        and its verdict is applied as frame k+1 begins (waiting for it if it is not done: the same tracks
-        go, one frame later); False: in frame k, before its verification.
     align_every: each check aligns the tracks of every this-many-th model point onto their taught
         patches (subpixel.py), in turn by model index, so each track is put back on its point every
         align_every × describe_every tracked frames as well as at every re-anchoring (whose full matching
@@ -154,7 +160,7 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     max_missed_reanchors: Annotated[int, msgspec.Meta(ge=0, le=100)] = 2
     missed_agreement_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.5
     describe_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 3
-    describe_in_background: bool = True
+    checks_between_frames: bool = True
     align_every: Annotated[int, msgspec.Meta(ge=0, le=100)] = 0
 
 
@@ -259,12 +265,10 @@ class TrackingMatcher:
         self._reanchor_matcher = matcher.twin()
         self._executor: ThreadPoolExecutor | None = None
         self._job: _ReanchorJob | None = None
-        # The descriptor check off the frame's path: its own describer (not shared across threads).
-        self._background_describer = (FeatureExtractor(matcher.extractor.settings)
-                                      if self._describer is not None and settings.describe_in_background else None)
-        self._describe_executor: ThreadPoolExecutor | None = None
-        self._verdict: Future[tuple[Tracks, Tracks]] | tuple[Tracks, Tracks] | None = None
-        self._check_merged = False  # a re-anchoring's tracks merged unchecked: this frame's check is due
+        # The last tracked frame's checks, due between frames (checks_between_frames); None: none due.
+        self._pending: _PendingChecks | None = None
+        self._between_done = True  # between_frames ran since the last frame
+        self._merged = False  # a re-anchoring was merged between frames: the next result says so
         self._checks = 0  # the checks so far: whose turn it is to be aligned (align_every)
 
     def reset(self) -> None:
@@ -272,8 +276,8 @@ class TrackingMatcher:
         self._previous, self._tracks, self._acquired, self._since_full = None, None, None, 0
         self._motion_model = None
         self._job = None  # a re-anchoring still running finishes unread
-        self._verdict = None  # so does a descriptor check
-        self._check_merged = False
+        self._pending = None
+        self._merged = False
 
     def warm(self, image: npt.NDArray[Any], camera: Any) -> MatchResult:
         """Run every path once (full matching, optical flow, descriptors at given pixels), then reset.
@@ -289,11 +293,8 @@ class TrackingMatcher:
         grid = Tracks(np.zeros(n, np.int64), np.column_stack((u.ravel(), v.ravel())),
                       np.full(n, 31.0, np.float32), np.zeros(n, np.float32), np.zeros(n, np.int32), np.zeros(n),
                       np.zeros(n), np.zeros(n, np.int32))
-        followed = self._follow(grid, gray, gray)
+        followed, _ = self._follow(grid, gray, gray)
         self._checked(followed, gray)
-        if self._background_describer is not None:
-            self._submit_check(followed, gray)
-            self._collect_verdict()
         self.reset()
         return result
 
@@ -312,14 +313,12 @@ class TrackingMatcher:
             self._camera_key = key
         settings = self.settings
         result: MatchResult | None = None
-        merged = False
-        merge_s = describe_s = 0.0
+        # Nobody ran the last frame's checks and merge after it (a caller that does not publish): now, untimed
+        # here, as between_frames would have been.
+        self.between_frames()
+        self._between_done = False
+        merged, self._merged = self._merged, False
         if settings.enabled and self.tracking and self._previous is not None:
-            self._apply_verdict()  # before the merge, whose tracks the last frame's check did not see
-            checked = time.perf_counter()
-            describe_s = checked - preprocessed
-            merged = self._merge_reanchor()
-            merge_s = time.perf_counter() - checked
             result = self._track(gray, camera, time.perf_counter())
         if result is None:
             self._job = None
@@ -327,26 +326,50 @@ class TrackingMatcher:
         else:
             if settings.reanchor_frames > 0 and self._since_full >= settings.reanchor_frames and self._job is None:
                 self._start_reanchor(image, camera, gray)
-            # A tracked frame's steps: the preprocessing and the re-anchoring's merge came before `track`.
-            timings = {**result.timings_s, "preprocess": preprocessed - start, "merge": merge_s,
-                       "total": time.perf_counter() - start}
-            timings["describe"] = timings.get("describe", 0.0) + describe_s  # the verdict waited for, applied
+            # A tracked frame's steps: the preprocessing came before `track`.
+            timings = {**result.timings_s, "preprocess": preprocessed - start, "total": time.perf_counter() - start}
             result = _replace(result, timings_s=timings)
         self._previous = gray
         return _replace(result, reanchored=True) if merged else result
 
+    def between_frames(self) -> dict[str, float]:
+        """The work the last frame's result did not wait for: its tracks' forward–backward and descriptor
+        checks (when due), then a finished re-anchoring's merge. Call it once the result is out; the next
+        `match` calls it if nobody did (a second call does nothing). Returns its steps' seconds."""
+        if self._between_done:
+            return {}
+        self._between_done = True
+        start = time.perf_counter()
+        pending, self._pending = self._pending, None
+        if pending is not None and pending.tracks is self._tracks:
+            self._tracks = self._pending_checked(pending)
+        checked = time.perf_counter()
+        self._merged = self._merge_reanchor() or self._merged
+        return {"check": checked - start, "merge": time.perf_counter() - checked}
+
+    def _pending_checked(self, pending: _PendingChecks) -> Tracks:
+        """A tracked frame's tracks after the checks it left for between frames."""
+        tracks = pending.tracks
+        if pending.round_trip and len(tracks):
+            back, ok = self._flow(tracks.pixels, pending.gray, pending.previous)
+            returned = np.linalg.norm(back - pending.started_at, axis=1)
+            fresh = np.isnan(pending.started_at[:, 0])  # a top-up's: found in the frame, not followed into it
+            tracks = tracks.subset(fresh | (ok & (returned <= self.settings.forward_backward_px)))
+        if pending.describe:
+            tracks = self._checked(tracks, pending.gray)
+        return tracks
+
     def close(self) -> None:
         """Stop the re-anchoring thread (a running job is finished first)."""
-        for executor in (self._executor, self._describe_executor):
-            if executor is not None:
-                executor.shutdown(wait=True)
-        self._executor = self._describe_executor = None
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+        self._executor = None
 
     # --- the two paths -------------------------------------------------------------
 
     def _full(self, image: npt.NDArray[Any], camera: Any, start: float) -> MatchResult:
         result = self.matcher.match(image, camera)
-        self._verdict = None  # its tracks are gone
+        self._pending = None  # its tracks are gone
         self._since_full = 1
         self._tracked_frames = 0
         self._tracks = None if result.lost else self._capped(Tracks.of(result))
@@ -364,11 +387,11 @@ class TrackingMatcher:
         settings = self.settings
         self._tracked_frames += 1
         round_trip = self._tracked_frames % settings.forward_backward_every == 0
-        tracks = self._follow(self._tracks, self._previous, gray, round_trip=round_trip)
+        describe_now = self._tracked_frames % settings.describe_every == 0
+        later = settings.checks_between_frames
+        tracks, started_at = self._follow(self._tracks, self._previous, gray, round_trip=round_trip and not later)
         followed = time.perf_counter()
-        describe_now = self._tracked_frames % settings.describe_every == 0 or self._check_merged
-        self._check_merged = False
-        if describe_now and self._background_describer is None:
+        if describe_now and not later:
             tracks = self._checked(tracks, gray)
         described = time.perf_counter()
         if len(tracks) < settings.min_tracks:
@@ -393,8 +416,13 @@ class TrackingMatcher:
         kept = tracks.subset(keep)
         self._tracks = kept
         self._since_full += 1
-        if describe_now and self._background_describer is not None:
-            self._submit_check(kept, gray)
+        if later and (round_trip or describe_now):
+            # Where each kept track started, for the backward pass: a top-up's new tracks have no start
+            # (they were found in this frame, not followed into it) and stay at their pixel.
+            origin = np.full((len(tracks), 2), np.nan)
+            origin[:followed_count] = started_at
+            start_pixels = origin[keep]
+            self._pending = _PendingChecks(kept, self._previous, gray, start_pixels, round_trip, describe_now)
         return MatchResult(
             reference_indices=kept.reference_indices, pixels=kept.pixels, normalized=normalized[keep],
             distances=kept.distance, keypoints_detected=detected, tentative=len(tracks), verified=verified,
@@ -462,11 +490,8 @@ class TrackingMatcher:
         # accumulated steps). Tracks full matching did not find are dropped.
         anchored = self._capped(Tracks.of(full))
         if job.gray is not self._previous:
-            anchored = self._follow(anchored, job.gray, self._previous)
-            if self._background_describer is None:
-                anchored = self._checked(anchored, self._previous)
-            else:  # checked in the thread with this frame's output (_track), off the frame's path
-                self._check_merged = True
+            anchored, _ = self._follow(anchored, job.gray, self._previous)
+            anchored = self._checked(anchored, self._previous)
         if len(anchored) < self.settings.min_tracks:
             # Followed from its frame to the previous one, too few of full matching's points survived (the
             # view moved on meanwhile): the tracks stay as they are, and the next re-anchoring tries again.
@@ -531,46 +556,47 @@ class TrackingMatcher:
         return result.inliers, result.verified
 
     def _follow(self, tracks: Tracks, previous: npt.NDArray[np.uint8], gray: npt.NDArray[np.uint8], *,
-                round_trip: bool = True) -> Tracks:
-        """Lucas–Kanade, forward and (round_trip) back; tracks that fail either way, or leave the image, are dropped."""
+                round_trip: bool = True) -> tuple[Tracks, FloatArray]:
+        """Lucas–Kanade, forward and (round_trip) back; tracks that fail either way, or leave the image, are
+        dropped. Returns the survivors and where each started (its pixel in `previous`)."""
+        if len(tracks) == 0:
+            return tracks, tracks.pixels
+        forward, keep = self._flow(tracks.pixels, previous, gray)
+        if round_trip:
+            backward, back_ok = self._flow(forward, gray, previous)
+            keep &= back_ok & (np.linalg.norm(backward - tracks.pixels, axis=1) <= self.settings.forward_backward_px)
+        return tracks.subset(keep).moved_to(forward[keep]), tracks.pixels[keep]
+
+    def _flow(self, pixels: FloatArray, before: npt.NDArray[np.uint8],
+              after: npt.NDArray[np.uint8]) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+        """Pyramidal Lucas–Kanade of `pixels` from `before` to `after`: where each went, and whether it
+        was followed (converged, and inside the crop off its margin: one at the crop's edge ran out of it)."""
         import cv2
 
-        if len(tracks) == 0:
-            return tracks
         settings = self.settings
         window = (settings.window_px, settings.window_px)
-        # Only the region around the tracks is needed: both pyramids of a crop cost a fraction of
+        # Only the region around the points is needed: both pyramids of a crop cost a fraction of
         # the frame's. Its margin holds the window at the coarsest level and a fast motion; its
         # corner is on the coarsest level's grid, so the pyramids sample as the whole frame's do.
         reach = settings.window_px * 2 ** settings.pyramid_levels // 2 + _MOTION_MARGIN_PX
-        (x0, y0), (x1, y1) = _crop(tracks.pixels, reach, gray.shape, 2 ** settings.pyramid_levels)
+        (x0, y0), (x1, y1) = _crop(pixels, reach, after.shape, 2 ** settings.pyramid_levels)
         origin = np.array([x0, y0], np.float32)
-        before, after = previous[y0:y1, x0:x1], gray[y0:y1, x0:x1]
-        start = (tracks.pixels.astype(np.float32) - origin).reshape(-1, 1, 2)
-        forward, status, _ = cv2.calcOpticalFlowPyrLK(before, after, start, None, winSize=window,
-                                                      maxLevel=settings.pyramid_levels, criteria=self._criteria)
-        keep = status.ravel() == 1
-        if round_trip:
-            backward, back_status, _ = cv2.calcOpticalFlowPyrLK(after, before, forward, None, winSize=window,
-                                                                maxLevel=settings.pyramid_levels,
-                                                                criteria=self._criteria)
-            returned = np.linalg.norm(backward.reshape(-1, 2) - start.reshape(-1, 2), axis=1)
-            keep &= (back_status.ravel() == 1) & (returned <= settings.forward_backward_px)
-        forward = forward.reshape(-1, 2).astype(np.float64) + origin
-        # Inside the crop (and so the frame), off its margin: a track at the crop's edge ran out of it.
-        keep &= (forward[:, 0] >= x0 + 1) & (forward[:, 0] <= x1 - 2) & (forward[:, 1] >= y0 + 1) & \
-            (forward[:, 1] <= y1 - 2)
-        return tracks.subset(keep).moved_to(forward[keep])
+        start = (pixels.astype(np.float32) - origin).reshape(-1, 1, 2)
+        moved, status, _ = cv2.calcOpticalFlowPyrLK(before[y0:y1, x0:x1], after[y0:y1, x0:x1], start, None,
+                                                    winSize=window, maxLevel=settings.pyramid_levels,
+                                                    criteria=self._criteria)
+        moved = moved.reshape(-1, 2).astype(np.float64) + origin
+        ok = (status.ravel() == 1) & (moved[:, 0] >= x0 + 1) & (moved[:, 0] <= x1 - 2) & \
+            (moved[:, 1] >= y0 + 1) & (moved[:, 1] <= y1 - 2)
+        return moved, ok
 
-    def _checked(self, tracks: Tracks, gray: npt.NDArray[np.uint8], describer: FeatureExtractor | None = None,
-                 turn: int | None = None) -> Tracks:
+    def _checked(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
         """The descriptor check, then the survivors whose turn it is (align_every) aligned onto their taught
         patches (subpixel.py): Lucas–Kanade follows a pixel, not the point, so a track would keep the offset
-        it was found with and gather more; alignment puts it back on its point. `turn`: the check's number
-        (given when the check runs in a thread; else the next)."""
-        if turn is None:
-            turn = self._next_turn()
-        tracks = self._check_descriptors(tracks, gray, describer)
+        it was found with and gather more; alignment puts it back on its point."""
+        self._checks += 1
+        turn = self._checks
+        tracks = self._check_descriptors(tracks, gray)
         aligner = self.matcher.aligner
         if aligner is None or len(tracks) == 0 or self.settings.align_every == 0:
             return tracks
@@ -578,10 +604,6 @@ class TrackingMatcher:
         alignment = aligner.align(gray, tracks.reference_indices, tracks.pixels, only=due)
         kept = alignment.kept(self.matcher.settings.min_matches, self.matcher.alignment.min_aligned_fraction)
         return tracks.moved_to(alignment.pixels).subset(kept)
-
-    def _next_turn(self) -> int:
-        self._checks += 1
-        return self._checks
 
     def _with_aligned(self, tracks: Tracks, extra: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
         """The tracks and beside them the new ones aligned onto their taught patches, those that would not align
@@ -594,13 +616,11 @@ class TrackingMatcher:
         alignment = aligner.align(gray, combined.reference_indices, combined.pixels, only=new)
         return combined.moved_to(alignment.pixels).subset(~new | alignment.aligned)
 
-    def _check_descriptors(self, tracks: Tracks, gray: npt.NDArray[np.uint8],
-                           describer: FeatureExtractor | None = None) -> Tracks:
-        """Describe each track at its new pixel (no detection); keep those that still look like their model point.
-        `describer`: the extractor to describe with (a thread's own; default the frame path's)."""
+    def _check_descriptors(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
+        """Describe each track at its new pixel (no detection); keep those that still look like their model point."""
         import cv2
 
-        describer = describer or self._describer
+        describer = self._describer
         limit = self.settings.max_descriptor_distance
         if describer is None or limit <= 0 or len(tracks) == 0:
             return tracks
@@ -631,34 +651,6 @@ class TrackingMatcher:
         # In the tracks' own order (compute() returns them by octave): a check drops tracks, it does not sort them.
         order = np.argsort(which[good], kind="stable")
         return tracks.subset(which[good][order]).checked(distances[good][order])
-
-    def _submit_check(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> None:
-        """The descriptor check of this frame's tracks, in a thread; its verdict is applied by the next frame."""
-        if self._describe_executor is None:
-            self._describe_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="matcher-describe",
-                                                         initializer=_yield_to_the_frames)
-        turn = self._next_turn()
-        self._verdict = self._describe_executor.submit(
-            lambda: (tracks, self._checked(tracks, gray, self._background_describer, turn)))
-
-    def _collect_verdict(self) -> tuple[Tracks, Tracks] | None:
-        """(the tracks checked, those that passed) of the check under way, waiting for it; None if none."""
-        verdict, self._verdict = self._verdict, None
-        if verdict is None:
-            return None
-        if isinstance(verdict, Future):
-            try:
-                return verdict.result()
-            except Exception:  # noqa: BLE001 - a failed check leaves the tracks as they are
-                return None
-        return verdict
-
-    def _apply_verdict(self) -> None:
-        """The tracks the last check passed, with their new distances, in place of the tracks it checked: those
-        of the frame before, unchanged since (a full matching or a reset in between dropped the verdict)."""
-        verdict = self._collect_verdict()
-        if verdict is not None and verdict[0] is self._tracks:
-            self._tracks = verdict[1]
 
     def _detect_uncovered(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> tuple[Tracks, int]:
         """New model points from a small detection where the object's region has no track."""
@@ -760,6 +752,19 @@ def apply_gain_stretch(gray: npt.NDArray[np.uint8], cumulative_histogram: npt.ND
                        low_percentile: float = 1.0, high_percentile: float = 99.0) -> npt.NDArray[np.uint8]:
     """interfaces.features.normalize_gain from a cumulative histogram already made (the same table)."""
     return gain_stretch(gray, cumulative_histogram, low_percentile, high_percentile)
+
+
+@dataclass(frozen=True)
+class _PendingChecks:
+    """A tracked frame's checks left for between frames: its kept tracks, the frames they were followed
+    between, where each started (NaN: a top-up's, found in the frame), and which checks are due."""
+
+    tracks: Tracks
+    previous: npt.NDArray[np.uint8]
+    gray: npt.NDArray[np.uint8]
+    started_at: FloatArray
+    round_trip: bool
+    describe: bool
 
 
 @dataclass(frozen=True)
