@@ -147,7 +147,10 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     top_up_below: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.8
     top_up_features: Annotated[int, msgspec.Meta(ge=10, le=20000)] = 500
     top_up_cell_px: Annotated[int, msgspec.Meta(ge=4, le=256)] = 32
-    reanchor_frames: Annotated[int, msgspec.Meta(ge=0, le=100000)] = 15
+    # 20 (was 15): re-anchoring's full matching is a third of the matcher's CPU (≈ 50 ms of it each time);
+    # `objservo bench pipeline --tracking reanchor_frames=N` gave the matcher 31-32 % of a core at 15, 29-31 % at
+    # 20, 25.5 % at 30, and the replays' pixel error p50 grew 0.02 px from 15 to 30 (components/matcher/README.md).
+    reanchor_frames: Annotated[int, msgspec.Meta(ge=0, le=100000)] = 20
     reanchor_in_background: bool = True
     # RANSAC hypotheses on a tracked frame: tracks are mostly inliers, so 64 triples draw a
     # clean one with certainty (at 70 % inliers (1 − 0.7³)⁶⁴ < 1e-10); full matching keeps its own.
