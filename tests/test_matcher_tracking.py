@@ -138,7 +138,8 @@ def test_checks_between_frames_drop_and_update_exactly_what_the_check_in_the_fra
     frame k's tracks in frame k's image leaves (align_every: the same ones aligned), and frame k+1 starts
     from those."""
     _, images = trajectory
-    settings = TrackingSettings(align_every=2, describe_every=1, forward_backward_every=1000, reanchor_frames=0)
+    settings = TrackingSettings(align_every=2, describe_every=1, forward_backward_every=1000, reanchor_frames=0,
+                                refine_every=0)  # the check alone
     tracker = TrackingMatcher(FeatureMatcher.for_model(model), settings)
     tracker.match(images[0], CAMERA)
     tracker.match(images[1], CAMERA)
@@ -188,7 +189,9 @@ def test_tracks_an_occluder_slides_over_are_dropped_within_the_checks_period(
     every 3rd frame, the verification on every frame), and what is reported stays true.
     """
     poses, images = trajectory
-    settings = TrackingSettings(forward_backward_every=forward_backward_every, reanchor_frames=0)
+    # Re-anchoring (here only the top-up's) at once, not in a thread: the same steps on every run.
+    settings = TrackingSettings(forward_backward_every=forward_backward_every, reanchor_frames=0,
+                                reanchor_in_background=False)
     tracker = TrackingMatcher(FeatureMatcher.for_model(model), settings)
     first = tracker.match(images[0], CAMERA)
     low, high = first.pixels.min(axis=0), first.pixels.max(axis=0)
@@ -273,9 +276,10 @@ def test_background_reanchoring_is_merged_when_it_is_done(model, trajectory) -> 
         assert np.mean(errors_px(model, result, pose) < 3.0) >= 0.95
 
 
-def test_top_up_adds_true_model_points_where_the_tracks_do_not_cover(model, trajectory) -> None:  # noqa: ANN001
+def test_top_up_in_the_frame_adds_true_model_points_where_the_tracks_do_not_cover(model, trajectory) -> None:  # noqa: ANN001
     poses, images = trajectory
-    tracker = TrackingMatcher(FeatureMatcher.for_model(model), TrackingSettings(min_tracks=10))
+    tracker = TrackingMatcher(FeatureMatcher.for_model(model), TrackingSettings(min_tracks=10,
+                                                                                top_up_in_background=False))
     first = tracker.match(images[0], CAMERA)
     tracks = tracker._tracks  # noqa: SLF001
     assert tracks is not None
@@ -290,6 +294,31 @@ def test_top_up_adds_true_model_points_where_the_tracks_do_not_cover(model, traj
     assert np.mean(errors[added] < 3.0) >= 0.9
     right_of_tracks = result.pixels[added, 0] > np.max(tracks.pixels[left, 0])
     assert right_of_tracks.sum() >= 5  # the new points are where the tracks were lost
+
+
+def test_top_up_by_reanchoring_brings_back_true_points_without_a_detection_in_the_frame(model, trajectory) -> None:  # noqa: ANN001
+    """The default: too few tracks start a re-anchoring at once (here inline, merged at the next frame, as the
+    thread's would be when done); the frame that finds too few is tracked as it is."""
+    poses, images = trajectory
+    tracker = TrackingMatcher(FeatureMatcher.for_model(model), TrackingSettings(min_tracks=10,
+                                                                                reanchor_in_background=False))
+    tracker.match(images[0], CAMERA)
+    tracks = tracker._tracks  # noqa: SLF001
+    assert tracks is not None
+    left = tracks.pixels[:, 0] < np.median(tracks.pixels[:, 0])
+    tracker._tracks = tracks.subset(left)  # noqa: SLF001 - lose the right half, as if it had been occluded
+    short = tracker.match(images[1], CAMERA)
+    assert short.mode is MatchMode.TRACKED and short.keypoints_detected == 0  # no detection in this frame
+    assert len(short) <= left.sum()
+    restored = tracker.match(images[2], CAMERA)
+    assert restored.reanchored and restored.mode is MatchMode.TRACKED
+    added = ~np.isin(restored.reference_indices, tracks.reference_indices[left])
+    errors = errors_px(model, restored, poses[2])
+    print(f"kept {left.sum()} tracks, {len(short)} in the short frame, {len(restored)} after the merge")
+    assert added.sum() >= 10 and np.mean(errors[added] < 3.0) >= 0.9
+    assert (restored.pixels[added, 0] > np.max(tracks.pixels[left, 0])).sum() >= 5  # where the tracks were lost
+    # Nothing more is asked for until the tracks fall short again.
+    assert tracker.match(images[3], CAMERA).mode is MatchMode.TRACKED and tracker._job is None  # noqa: SLF001
 
 
 def test_a_new_calibration_or_frame_size_restarts_from_full_matching(model, trajectory) -> None:  # noqa: ANN001

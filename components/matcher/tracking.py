@@ -114,6 +114,9 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     min_tracks: fewer verified tracks than this and the frame is matched in full.
     min_inlier_fraction: the verification keeps less than this share of the tracks → full.
     top_up_below: tracks below this fraction of the last full matching's → top up.
+    top_up_in_background: the top-up is a re-anchoring started at once, in its thread (full matching finds
+        the points the tracks lost, merged when done: no frame waits for a detection); False: the detection
+        where the object has no track, in the frame.
     top_up_features: the top-up detection's keypoint budget.
     top_up_cell_px: the grid that says where the object has no track.
     reanchor_frames: full matching at least this often (0: only when tracking fails).
@@ -126,12 +129,17 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     describe_every: the descriptor check (step 2) runs on every this-many-th tracked frame (1: every
         frame); between, the verification guards each frame.
     align_every: each check aligns the tracks of every this-many-th model point onto their taught
-        patches (subpixel.py), in turn by model index, so each track is put back on its point every
-        align_every × describe_every tracked frames as well as at every re-anchoring (whose full matching
-        aligns its matches); 0 (default): only there. In `objservo bench pipeline` (start_far) the estimate's
-        error p50 / p99 was 0.14–0.37 / 0.97–1.05 mm with `--tracking align_every=100` (nearly 0; two runs),
-        0.10–0.16 / 0.62–0.78 mm with 5 (five runs) and 0.81–1.29 / 2.14–2.85 mm with alignment off, at
-        28.3–30.3 against 29.0–34.9 % of a core for the matcher (README.md, Pipeline latency).
+        patches (subpixel.py), in turn by model index, and an aligned track is anchored in that frame: each
+        track is put back on its point every align_every × describe_every tracked frames (15 by default) as
+        well as at every re-anchoring (whose full matching aligns its matches); 0: only there.
+    refine_every: on every this-many-th tracked frame, between frames, each track is followed again from its
+        anchor frame (where a detection or an alignment put it on its point) straight to the frame, starting
+        where the frame-to-frame steps took it: their sum drifts, one step from the anchor does not (0: off).
+    refine_levels: that step's pyramid levels (0: none; it starts within a fraction of a pixel).
+    refine_max_px: a track that step would move further keeps its pixel.
+    Replays of the shipped scenarios (module doc of bench.py; 180 frames each) at re-anchoring every 20
+    frames without either: pixel error p99 1.05–1.12 px; with align_every 5 and refine_every 3 at re-anchoring
+    every 60: 0.61–0.78 px (full matching 0.53–0.70), at less CPU (components/matcher/README.md).
     """
 
     enabled: bool = True
@@ -145,12 +153,14 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     min_tracks: Annotated[int, msgspec.Meta(ge=1, le=10000)] = 30
     min_inlier_fraction: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.7
     top_up_below: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.8
+    top_up_in_background: bool = True
     top_up_features: Annotated[int, msgspec.Meta(ge=10, le=20000)] = 500
     top_up_cell_px: Annotated[int, msgspec.Meta(ge=4, le=256)] = 32
-    # 20 (was 15): re-anchoring's full matching is a third of the matcher's CPU (≈ 50 ms of it each time);
-    # `objservo bench pipeline --tracking reanchor_frames=N` gave the matcher 31-32 % of a core at 15, 29-31 % at
-    # 20, 25.5 % at 30, and the replays' pixel error p50 grew 0.02 px from 15 to 30 (components/matcher/README.md).
-    reanchor_frames: Annotated[int, msgspec.Meta(ge=0, le=100000)] = 20
+    # 60 (2 s; 15 before the tracks were aligned and refined from their anchors between frames): re-anchoring's
+    # full matching costs ≈ 50 ms of CPU each time, a third of the matcher's at 15 (`objservo bench pipeline
+    # --tracking reanchor_frames=N`: 31-32 % of a core at 15, 29-31 % at 20, 25.5 % at 30, before alignment and
+    # refinement took over keeping each track on its point; components/matcher/README.md).
+    reanchor_frames: Annotated[int, msgspec.Meta(ge=0, le=100000)] = 60
     reanchor_in_background: bool = True
     # RANSAC hypotheses on a tracked frame: tracks are mostly inliers, so 64 triples draw a
     # clean one with certainty (at 70 % inliers (1 − 0.7³)⁶⁴ < 1e-10); full matching keeps its own.
@@ -164,7 +174,10 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     missed_agreement_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.5
     describe_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 3
     checks_between_frames: bool = True
-    align_every: Annotated[int, msgspec.Meta(ge=0, le=100)] = 0
+    align_every: Annotated[int, msgspec.Meta(ge=0, le=100)] = 5
+    refine_every: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 3
+    refine_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 0
+    refine_max_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
 
 
 @dataclass(frozen=True)
@@ -181,13 +194,18 @@ class Tracks:
     distance: FloatArray
     # Re-anchorings since a detection last put the track on its point (0: found by the last one).
     missed: npt.NDArray[np.int32]
+    # The frame that last put the track on its point (a detection, aligned; TrackingMatcher's anchor images,
+    # -1: none) and its pixel there: between frames it is followed from there, not by the sum of its steps.
+    anchor: npt.NDArray[np.int64]
+    anchor_pixels: FloatArray
 
     def __len__(self) -> int:
         return int(self.reference_indices.shape[0])
 
     def subset(self, keep: npt.NDArray[Any]) -> Tracks:
         return Tracks(self.reference_indices[keep], self.pixels[keep], self.size[keep], self.angle[keep],
-                      self.octave[keep], self.anchor_distance[keep], self.distance[keep], self.missed[keep])
+                      self.octave[keep], self.anchor_distance[keep], self.distance[keep], self.missed[keep],
+                      self.anchor[keep], self.anchor_pixels[keep])
 
     def moved_to(self, pixels: FloatArray) -> Tracks:
         return dataclasses.replace(self, pixels=pixels)
@@ -195,19 +213,28 @@ class Tracks:
     def checked(self, distance: FloatArray) -> Tracks:
         return dataclasses.replace(self, distance=distance)
 
+    def anchored(self, anchor: int, rows: npt.NDArray[Any] | None = None) -> Tracks:
+        """The tracks (or those of `rows`) anchored where they are now, in frame `anchor`."""
+        frames, pixels = self.anchor.copy(), self.anchor_pixels.copy()
+        which = np.ones(len(self), bool) if rows is None else rows
+        frames[which], pixels[which] = anchor, self.pixels[which]
+        return dataclasses.replace(self, anchor=frames, anchor_pixels=pixels)
+
     @classmethod
-    def of(cls, result: MatchResult) -> Tracks:
+    def of(cls, result: MatchResult, anchor: int = -1) -> Tracks:
         distances = result.distances.astype(np.float64)
-        return cls(result.reference_indices.astype(np.int64), result.pixels.astype(np.float64),
+        n = len(distances)
+        pixels = result.pixels.astype(np.float64)
+        return cls(result.reference_indices.astype(np.int64), pixels,
                    result.keypoint_size.astype(np.float32), result.keypoint_angle.astype(np.float32),
                    result.keypoint_octave.astype(np.int32), distances, distances.copy(),
-                   np.zeros(len(distances), np.int32))
+                   np.zeros(n, np.int32), np.full(n, anchor, np.int64), pixels.copy())
 
     @classmethod
     def concatenate(cls, first: Tracks, second: Tracks) -> Tracks:
         return cls(*(np.concatenate((getattr(first, name), getattr(second, name)))
                      for name in ("reference_indices", "pixels", "size", "angle", "octave", "anchor_distance",
-                                  "distance", "missed")))
+                                  "distance", "missed", "anchor", "anchor_pixels")))
 
 
 def spread_subset(pixels: FloatArray, quality: FloatArray, count: int) -> npt.NDArray[np.intp]:
@@ -273,6 +300,12 @@ class TrackingMatcher:
         self._between_done = True  # between_frames ran since the last frame
         self._merged = False  # a re-anchoring was merged between frames: the next result says so
         self._checks = 0  # the checks so far: whose turn it is to be aligned (align_every)
+        # The frames tracks are anchored in (Tracks.anchor → preprocessed image), while a track refers to one.
+        self._anchor_images: dict[int, npt.NDArray[np.uint8]] = {}
+        self._anchors_made = 0
+        # A top-up is a re-anchoring started early (top_up_in_background).
+        self._tops_up_by_reanchoring = settings.top_up_in_background
+        self._reanchor_due = False
 
     def reset(self) -> None:
         """Forget the tracks: the next frame is matched in full."""
@@ -281,6 +314,8 @@ class TrackingMatcher:
         self._job = None  # a re-anchoring still running finishes unread
         self._pending = None
         self._merged = False
+        self._anchor_images = {}
+        self._reanchor_due = False
 
     def warm(self, image: npt.NDArray[Any], camera: Any) -> MatchResult:
         """Run every path once (full matching, optical flow, descriptors at given pixels), then reset.
@@ -293,9 +328,10 @@ class TrackingMatcher:
         height, width = gray.shape[:2]
         u, v = np.meshgrid(np.linspace(0.3, 0.7, 4) * width, np.linspace(0.3, 0.7, 4) * height)
         n = u.size
-        grid = Tracks(np.zeros(n, np.int64), np.column_stack((u.ravel(), v.ravel())),
-                      np.full(n, 31.0, np.float32), np.zeros(n, np.float32), np.zeros(n, np.int32), np.zeros(n),
-                      np.zeros(n), np.zeros(n, np.int32))
+        pixels = np.column_stack((u.ravel(), v.ravel()))
+        grid = Tracks(np.zeros(n, np.int64), pixels, np.full(n, 31.0, np.float32), np.zeros(n, np.float32),
+                      np.zeros(n, np.int32), np.zeros(n), np.zeros(n), np.zeros(n, np.int32),
+                      np.full(n, -1, np.int64), pixels.copy())
         followed, _ = self._follow(grid, gray, gray)
         self._checked(followed, gray)
         self.reset()
@@ -325,9 +361,10 @@ class TrackingMatcher:
             result = self._track(gray, camera, time.perf_counter())
         if result is None:
             self._job = None
-            result = self._full(image, camera, start)
+            result = self._full(image, camera, start, gray)
         else:
-            if settings.reanchor_frames > 0 and self._since_full >= settings.reanchor_frames and self._job is None:
+            due = self._reanchor_due or (settings.reanchor_frames > 0 and self._since_full >= settings.reanchor_frames)
+            if due and self._job is None:
                 self._start_reanchor(image, camera, gray)
             # A tracked frame's steps: the preprocessing came before `track`.
             timings = {**result.timings_s, "preprocess": preprocessed - start, "total": time.perf_counter() - start}
@@ -348,7 +385,43 @@ class TrackingMatcher:
             self._tracks = self._pending_checked(pending)
         checked = time.perf_counter()
         self._merged = self._merge_reanchor() or self._merged
-        return {"check": checked - start, "merge": time.perf_counter() - checked}
+        merged = time.perf_counter()
+        every = self.settings.refine_every
+        if every and self._tracks is not None and self._previous is not None and self._tracked_frames % every == 0:
+            self._tracks = self._refined(self._tracks, self._previous)
+        self._forget_anchors()
+        return {"check": checked - start, "merge": merged - checked, "refine": time.perf_counter() - merged}
+
+    def _anchor_in(self, gray: npt.NDArray[np.uint8]) -> int:
+        """The anchor id of this frame's image (a new one unless it is already an anchor)."""
+        for anchor, image in self._anchor_images.items():
+            if image is gray:
+                return anchor
+        self._anchors_made += 1
+        self._anchor_images[self._anchors_made] = gray
+        return self._anchors_made
+
+    def _forget_anchors(self) -> None:
+        """Keep only the anchor images a track (or a re-anchoring under way) still refers to."""
+        used = set() if self._tracks is None else set(np.unique(self._tracks.anchor).tolist())
+        self._anchor_images = {anchor: image for anchor, image in self._anchor_images.items()
+                               if anchor in used or (self._job is not None and image is self._job.gray)}
+
+    def _refined(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
+        """Each track followed again from its anchor (where a detection put it on its point) straight to this
+        frame, starting where the frame-to-frame steps took it: their sum drifts, one step from the anchor does
+        not. A track the step from its anchor would move more than refine_max_px keeps its pixel."""
+        pixels = tracks.pixels.copy()
+        for anchor in np.unique(tracks.anchor).tolist():
+            image = self._anchor_images.get(anchor)
+            if image is None or image is gray:
+                continue
+            rows = np.flatnonzero(tracks.anchor == anchor)
+            moved, ok = self._flow(tracks.anchor_pixels[rows], image, gray, initial=pixels[rows],
+                                   levels=self.settings.refine_levels)
+            ok &= np.linalg.norm(moved - pixels[rows], axis=1) <= self.settings.refine_max_px
+            pixels[rows[ok]] = moved[ok]
+        return tracks.moved_to(pixels)
 
     def _pending_checked(self, pending: _PendingChecks) -> Tracks:
         """A tracked frame's tracks after the checks it left for between frames."""
@@ -370,12 +443,12 @@ class TrackingMatcher:
 
     # --- the two paths -------------------------------------------------------------
 
-    def _full(self, image: npt.NDArray[Any], camera: Any, start: float) -> MatchResult:
+    def _full(self, image: npt.NDArray[Any], camera: Any, start: float, gray: npt.NDArray[np.uint8]) -> MatchResult:
         result = self.matcher.match(image, camera)
         self._pending = None  # its tracks are gone
         self._since_full = 1
         self._tracked_frames = 0
-        self._tracks = None if result.lost else self._capped(Tracks.of(result))
+        self._tracks = None if result.lost else self._capped(Tracks.of(result, self._anchor_in(gray)))
         self._acquired = self._tracks
         self._full_count = self._target_count(len(result))
         self._motion_model = None
@@ -402,7 +475,9 @@ class TrackingMatcher:
         topped_up = False
         detected = 0
         followed_count = len(tracks)
-        if len(tracks) < settings.top_up_below * self._full_count:
+        if len(tracks) < settings.top_up_below * self._full_count and self._tops_up_by_reanchoring:
+            self._reanchor_due = True  # full matching in its thread finds what the tracks lost; no frame waits
+        elif len(tracks) < settings.top_up_below * self._full_count:
             extra, detected = self._detect_uncovered(tracks, gray)
             if len(extra):
                 tracks = self._with_aligned(tracks, self._capped(extra, self._room(len(tracks))), gray)
@@ -456,6 +531,7 @@ class TrackingMatcher:
     def _start_reanchor(self, image: npt.NDArray[Any], camera: Any, gray: npt.NDArray[np.uint8]) -> None:
         """Full matching of this frame, off the frame's path; merged by a later frame (_merge_reanchor)."""
         assert self._tracks is not None
+        self._reanchor_due = False
         frame = np.array(image, copy=True)  # the caller may reuse its buffer
         if self.settings.reanchor_in_background:
             if self._executor is None:
@@ -491,7 +567,7 @@ class TrackingMatcher:
         # on its point, and takes the detection's position (near the taught view, where detection
         # finds the taught pixels to the hundredth of a pixel, tracking keeps that, not its own
         # accumulated steps). Tracks full matching did not find are dropped.
-        anchored = self._capped(Tracks.of(full))
+        anchored = self._capped(Tracks.of(full, self._anchor_in(job.gray)))
         if job.gray is not self._previous:
             anchored, _ = self._follow(anchored, job.gray, self._previous)
             anchored = self._checked(anchored, self._previous)
@@ -501,6 +577,7 @@ class TrackingMatcher:
             # (Replaced by none, the next frame had nothing to follow: the matcher crashed, suite seed 9.)
             return False
         self._tracks = self._with_missed(anchored, self._tracks)
+        self._reanchor_due = False  # a top-up asked for while it ran: this was it
         self._acquired = self._tracks
         self._full_count = self._target_count(len(full))
         return True
@@ -570,24 +647,29 @@ class TrackingMatcher:
             keep &= back_ok & (np.linalg.norm(backward - tracks.pixels, axis=1) <= self.settings.forward_backward_px)
         return tracks.subset(keep).moved_to(forward[keep]), tracks.pixels[keep]
 
-    def _flow(self, pixels: FloatArray, before: npt.NDArray[np.uint8],
-              after: npt.NDArray[np.uint8]) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
-        """Pyramidal Lucas–Kanade of `pixels` from `before` to `after`: where each went, and whether it
-        was followed (converged, and inside the crop off its margin: one at the crop's edge ran out of it)."""
+    def _flow(self, pixels: FloatArray, before: npt.NDArray[np.uint8], after: npt.NDArray[np.uint8], *,
+              initial: FloatArray | None = None, levels: int | None = None
+              ) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+        """Pyramidal Lucas–Kanade of `pixels` from `before` to `after` (starting at `initial`, default where
+        they are; `levels` default pyramid_levels): where each went, and whether it was followed (converged,
+        and inside the crop off its margin: one at the crop's edge ran out of it)."""
         import cv2
 
         settings = self.settings
         window = (settings.window_px, settings.window_px)
+        levels = settings.pyramid_levels if levels is None else levels
         # Only the region around the points is needed: both pyramids of a crop cost a fraction of
         # the frame's. Its margin holds the window at the coarsest level and a fast motion; its
         # corner is on the coarsest level's grid, so the pyramids sample as the whole frame's do.
-        reach = settings.window_px * 2 ** settings.pyramid_levels // 2 + _MOTION_MARGIN_PX
-        (x0, y0), (x1, y1) = _crop(pixels, reach, after.shape, 2 ** settings.pyramid_levels)
+        reach = settings.window_px * 2 ** levels // 2 + _MOTION_MARGIN_PX
+        span = pixels if initial is None else np.concatenate((pixels, initial))
+        (x0, y0), (x1, y1) = _crop(span, reach, after.shape, 2 ** levels)
         origin = np.array([x0, y0], np.float32)
         start = (pixels.astype(np.float32) - origin).reshape(-1, 1, 2)
-        moved, status, _ = cv2.calcOpticalFlowPyrLK(before[y0:y1, x0:x1], after[y0:y1, x0:x1], start, None,
-                                                    winSize=window, maxLevel=settings.pyramid_levels,
-                                                    criteria=self._criteria)
+        guess = None if initial is None else (initial.astype(np.float32) - origin).reshape(-1, 1, 2)
+        moved, status, _ = cv2.calcOpticalFlowPyrLK(before[y0:y1, x0:x1], after[y0:y1, x0:x1], start, guess,
+                                                    winSize=window, maxLevel=levels, criteria=self._criteria,
+                                                    flags=0 if guess is None else cv2.OPTFLOW_USE_INITIAL_FLOW)
         moved = moved.reshape(-1, 2).astype(np.float64) + origin
         ok = (status.ravel() == 1) & (moved[:, 0] >= x0 + 1) & (moved[:, 0] <= x1 - 2) & \
             (moved[:, 1] >= y0 + 1) & (moved[:, 1] <= y1 - 2)
@@ -606,7 +688,8 @@ class TrackingMatcher:
         due = (tracks.reference_indices + turn) % self.settings.align_every == 0
         alignment = aligner.align(gray, tracks.reference_indices, tracks.pixels, only=due)
         kept = alignment.kept(self.matcher.settings.min_matches, self.matcher.alignment.min_aligned_fraction)
-        return tracks.moved_to(alignment.pixels).subset(kept)
+        # An aligned track is on its point: this frame is its anchor now.
+        return tracks.moved_to(alignment.pixels).anchored(self._anchor_in(gray), alignment.aligned).subset(kept)
 
     def _with_aligned(self, tracks: Tracks, extra: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
         """The tracks and beside them the new ones aligned onto their taught patches, those that would not align
@@ -614,10 +697,11 @@ class TrackingMatcher:
         combined = Tracks.concatenate(tracks, extra)
         aligner = self.matcher.aligner
         if aligner is None or len(extra) == 0:
-            return combined
+            return combined.anchored(self._anchor_in(gray), np.arange(len(combined)) >= len(tracks))
         new = np.arange(len(combined)) >= len(tracks)
         alignment = aligner.align(gray, combined.reference_indices, combined.pixels, only=new)
-        return combined.moved_to(alignment.pixels).subset(~new | alignment.aligned)
+        kept = ~new | alignment.aligned
+        return combined.moved_to(alignment.pixels).subset(kept).anchored(self._anchor_in(gray), new[kept])
 
     def _check_descriptors(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
         """Describe each track at its new pixel (no detection); keep those that still look like their model point."""
@@ -716,7 +800,8 @@ class TrackingMatcher:
         arrays = keypoint_arrays([keypoints[q] for q in queries], self._top_up.settings, gray.shape)
         extra = Tracks(trains.astype(np.int64), arrays["pixels"], arrays["size"], arrays["angle"],
                        arrays["octave"], distances.astype(np.float64), distances.astype(np.float64),
-                       np.zeros(len(distances), np.int32))
+                       np.zeros(len(distances), np.int32), np.full(len(distances), -1, np.int64),
+                       arrays["pixels"].copy())
         return extra, len(keypoints)
 
 
@@ -778,7 +863,8 @@ class _ReanchorJob:
 
 def _empty_tracks() -> Tracks:
     return Tracks(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, np.float32), np.zeros(0, np.float32),
-                  np.zeros(0, np.int32), np.zeros(0), np.zeros(0), np.zeros(0, np.int32))
+                  np.zeros(0, np.int32), np.zeros(0), np.zeros(0), np.zeros(0, np.int32), np.zeros(0, np.int64),
+                  np.zeros((0, 2)))
 
 
 def _replace(result: MatchResult, **changes: Any) -> MatchResult:
