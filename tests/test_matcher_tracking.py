@@ -421,7 +421,7 @@ def test_a_reanchoring_whose_points_are_all_lost_on_the_way_leaves_the_tracks_as
     before = len(tracker._tracks)  # noqa: SLF001
     full = FeatureMatcher.for_model(model).match(images[1], CAMERA)
     blank = np.zeros(images[1].shape[:2], np.uint8)
-    tracker._job = _ReanchorJob(blank, full)  # noqa: SLF001 - a finished re-anchoring, as from the thread
+    tracker._job = _ReanchorJob(blank, full, 2)  # noqa: SLF001 - a finished re-anchoring, as from the thread
     result = tracker.match(images[2], CAMERA)
     assert not result.reanchored and result.mode is not MatchMode.FULL and len(result) >= 0.8 * before
     assert np.mean(errors_px(model, result, poses[2]) < 3.0) >= 0.95
@@ -458,7 +458,7 @@ def test_points_a_reanchoring_misses_stay_tracked_for_max_missed_reanchors(model
         full = FeatureMatcher.for_model(model).match(images[k - 1], CAMERA)
         found = ~np.isin(point_of[full.reference_indices], list(missed_points))
         # A re-anchoring of the previous frame, finished: merged into this frame's tracking.
-        tracker._job = _ReanchorJob(tracker._previous, _only(full, found))  # noqa: SLF001 - as from the thread
+        tracker._job = _ReanchorJob(tracker._previous, _only(full, found), k)  # noqa: SLF001 - as from the thread
         result = tracker.match(images[k], CAMERA)
         assert result.reanchored and result.mode is not MatchMode.FULL
         assert len(np.unique(point_of[result.reference_indices])) == len(result)  # one track per point

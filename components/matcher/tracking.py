@@ -24,11 +24,15 @@ costs a few milliseconds:
    drift cannot accumulate: every surviving track is tied to the model.  It
    runs on every `describe_every`-th tracked frame (ORB's pyramid over the
    tracks' region is most of a tracked frame's cost); between, the
-   verification guards every frame.
+   verification guards every frame.  Each check also aligns every
+   `align_every`-th model point's track onto its taught patch (subpixel.py),
+   in turn, and that frame becomes the track's anchor (step 7).
 3. **Verify** the tracks geometrically exactly as full matching does
    (planar-motion RANSAC against the model's normalised points, geometry.py).
 4. **Top up** when fewer than `top_up_below` × the tracks of the last full
-   matching survive: detect a small budget of keypoints only where the object's
+   matching survive: by default (`top_up_in_background`) start a re-anchoring
+   (step 6) at once, whose merge brings back what the tracks lost.  Off, in the
+   frame: detect a small budget of keypoints only where the object's
    region has no track (cells of `top_up_cell_px`), match them against the whole
    model (ratio test against the best match at another point), keep those whose
    best is a point not tracked, and verify them together with the tracks.
@@ -45,9 +49,14 @@ costs a few milliseconds:
    putting it on its point, and it takes the detection's position (at the
    taught view detection finds the taught pixels exactly; a track keeps that,
    not the sum of its optical-flow steps).  No frame waits for it.
+7. **Follow again from the anchor** on every `refine_every`-th tracked frame:
+   each track is followed straight from its anchor frame (where a detection or
+   an alignment last put it on its point) to the frame, in one Lucas–Kanade
+   step starting where the frame-to-frame steps took it.  Their sum is a
+   random walk; one step from the anchor does not drift.
 
 **Between frames.**  By default (`checks_between_frames`) the checks of steps 1
-and 2 and a finished re-anchoring's merge run after a frame's result is out:
+and 2, a finished re-anchoring's merge and step 7 run after a frame's result is out:
 `between_frames()`, which the node calls once it has published the frame (the
 next `match` calls it if nobody did).  Frame k is published without waiting for
 them; their verdict applies from frame k+1, which is where a check in a thread
@@ -137,6 +146,8 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         where the frame-to-frame steps took it: their sum drifts, one step from the anchor does not (0: off).
     refine_levels: that step's pyramid levels (0: none; it starts within a fraction of a pixel).
     refine_max_px: a track that step would move further keeps its pixel.
+    refine_max_age: ... and a track anchored more than this many frames ago is not followed from there (the
+        view has changed too much for one translation step to compare the two patches fairly).
     Replays of the shipped scenarios (module doc of bench.py; 180 frames each) at re-anchoring every 20
     frames without either: pixel error p99 1.05–1.12 px; with align_every 5 and refine_every 3 at re-anchoring
     every 60: 0.61–0.78 px (full matching 0.53–0.70), at less CPU (components/matcher/README.md).
@@ -178,6 +189,7 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     refine_every: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 3
     refine_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 0
     refine_max_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
+    refine_max_age: Annotated[int, msgspec.Meta(ge=1, le=100000)] = 30
 
 
 @dataclass(frozen=True)
@@ -300,9 +312,11 @@ class TrackingMatcher:
         self._between_done = True  # between_frames ran since the last frame
         self._merged = False  # a re-anchoring was merged between frames: the next result says so
         self._checks = 0  # the checks so far: whose turn it is to be aligned (align_every)
-        # The frames tracks are anchored in (Tracks.anchor → preprocessed image), while a track refers to one.
-        self._anchor_images: dict[int, npt.NDArray[np.uint8]] = {}
+        # The frames tracks are anchored in (Tracks.anchor → preprocessed image, its frame number), while a
+        # track refers to one.
+        self._anchor_images: dict[int, tuple[npt.NDArray[np.uint8], int]] = {}
         self._anchors_made = 0
+        self._frames = 0
         # A top-up is a re-anchoring started early (top_up_in_background).
         self._tops_up_by_reanchoring = settings.top_up_in_background
         self._reanchor_due = False
@@ -355,6 +369,7 @@ class TrackingMatcher:
         # Nobody ran the last frame's checks and merge after it (a caller that does not publish): now, untimed
         # here, as between_frames would have been.
         self.between_frames()
+        self._frames += 1
         self._between_done = False
         merged, self._merged = self._merged, False
         if settings.enabled and self.tracking and self._previous is not None:
@@ -392,20 +407,20 @@ class TrackingMatcher:
         self._forget_anchors()
         return {"check": checked - start, "merge": merged - checked, "refine": time.perf_counter() - merged}
 
-    def _anchor_in(self, gray: npt.NDArray[np.uint8]) -> int:
-        """The anchor id of this frame's image (a new one unless it is already an anchor)."""
-        for anchor, image in self._anchor_images.items():
+    def _anchor_in(self, gray: npt.NDArray[np.uint8], frame: int | None = None) -> int:
+        """The anchor id of a frame's image (a new one unless it is already an anchor); `frame`: its number
+        (default: this frame's)."""
+        for anchor, (image, _) in self._anchor_images.items():
             if image is gray:
                 return anchor
         self._anchors_made += 1
-        self._anchor_images[self._anchors_made] = gray
+        self._anchor_images[self._anchors_made] = (gray, self._frames if frame is None else frame)
         return self._anchors_made
 
     def _forget_anchors(self) -> None:
         """Keep only the anchor images a track (or a re-anchoring under way) still refers to."""
         used = set() if self._tracks is None else set(np.unique(self._tracks.anchor).tolist())
-        self._anchor_images = {anchor: image for anchor, image in self._anchor_images.items()
-                               if anchor in used or (self._job is not None and image is self._job.gray)}
+        self._anchor_images = {anchor: entry for anchor, entry in self._anchor_images.items() if anchor in used}
 
     def _refined(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
         """Each track followed again from its anchor (where a detection put it on its point) straight to this
@@ -413,8 +428,8 @@ class TrackingMatcher:
         not. A track the step from its anchor would move more than refine_max_px keeps its pixel."""
         pixels = tracks.pixels.copy()
         for anchor in np.unique(tracks.anchor).tolist():
-            image = self._anchor_images.get(anchor)
-            if image is None or image is gray:
+            image, frame = self._anchor_images.get(anchor, (None, 0))
+            if image is None or image is gray or self._frames - frame > self.settings.refine_max_age:
                 continue
             rows = np.flatnonzero(tracks.anchor == anchor)
             moved, ok = self._flow(tracks.anchor_pixels[rows], image, gray, initial=pixels[rows],
@@ -541,7 +556,7 @@ class TrackingMatcher:
                 self._reanchor_matcher.match, frame, camera)
         else:
             outcome = self._reanchor_matcher.match(frame, camera)
-        self._job = _ReanchorJob(gray, outcome)
+        self._job = _ReanchorJob(gray, outcome, self._frames)
         self._since_full = 0
 
     def _merge_reanchor(self) -> bool:
@@ -567,7 +582,7 @@ class TrackingMatcher:
         # on its point, and takes the detection's position (near the taught view, where detection
         # finds the taught pixels to the hundredth of a pixel, tracking keeps that, not its own
         # accumulated steps). Tracks full matching did not find are dropped.
-        anchored = self._capped(Tracks.of(full, self._anchor_in(job.gray)))
+        anchored = self._capped(Tracks.of(full, self._anchor_in(job.gray, job.frame)))
         if job.gray is not self._previous:
             anchored, _ = self._follow(anchored, job.gray, self._previous)
             anchored = self._checked(anchored, self._previous)
@@ -859,6 +874,7 @@ class _PendingChecks:
 class _ReanchorJob:
     gray: npt.NDArray[np.uint8]  # frame k, preprocessed
     outcome: Future[MatchResult] | MatchResult  # full matching of frame k
+    frame: int  # k
 
 
 def _empty_tracks() -> Tracks:
