@@ -139,7 +139,7 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         frame); between, the verification guards each frame.
     align_every: each check aligns the tracks of every this-many-th model point onto their taught
         patches (subpixel.py), in turn by model index, and an aligned track is anchored in that frame: each
-        track is put back on its point every align_every × describe_every tracked frames (15 by default) as
+        track is put back on its point every align_every × describe_every tracked frames (9 by default) as
         well as at every re-anchoring (whose full matching aligns its matches); 0: only there.
     refine_every: on every this-many-th tracked frame, between frames, each track is followed again from its
         anchor frame (where a detection or an alignment put it on its point) straight to the frame, starting
@@ -149,8 +149,8 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     refine_max_age: ... and a track anchored more than this many frames ago is not followed from there (the
         view has changed too much for one translation step to compare the two patches fairly).
     Replays of the shipped scenarios (module doc of bench.py; 180 frames each) at re-anchoring every 20
-    frames without either: pixel error p99 1.05–1.12 px; with align_every 5 and refine_every 3 at re-anchoring
-    every 60: 0.61–0.78 px (full matching 0.53–0.70), at less CPU (components/matcher/README.md).
+    frames without either: pixel error p99 1.05–1.12 px; with align_every 3 and refine_every 3 at re-anchoring
+    every 60: 0.57–0.75 px (full matching 0.53–0.70), at less CPU (components/matcher/README.md).
     """
 
     enabled: bool = True
@@ -167,11 +167,11 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     top_up_in_background: bool = True
     top_up_features: Annotated[int, msgspec.Meta(ge=10, le=20000)] = 500
     top_up_cell_px: Annotated[int, msgspec.Meta(ge=4, le=256)] = 32
-    # 60 (2 s; 15 before the tracks were aligned and refined from their anchors between frames): re-anchoring's
-    # full matching costs ≈ 50 ms of CPU each time, a third of the matcher's at 15 (`objservo bench pipeline
-    # --tracking reanchor_frames=N`: 31-32 % of a core at 15, 29-31 % at 20, 25.5 % at 30, before alignment and
-    # refinement took over keeping each track on its point; components/matcher/README.md).
-    reanchor_frames: Annotated[int, msgspec.Meta(ge=0, le=100000)] = 60
+    # 90 (3 s; 15 before the checks' alignment and the refinement from anchors kept each track on its point
+    # between frames, and before a top-up became a re-anchoring): re-anchoring's full matching costs ≈ 50 ms of
+    # CPU each time, a third of the matcher's at 15 (`objservo bench pipeline --tracking reanchor_frames=N`:
+    # 31-32 % of a core at 15, 29-31 % at 20 then; with align_every 3, 29.6-29.9 % at 60 and 27.9-28.4 % at 90).
+    reanchor_frames: Annotated[int, msgspec.Meta(ge=0, le=100000)] = 90
     reanchor_in_background: bool = True
     # RANSAC hypotheses on a tracked frame: tracks are mostly inliers, so 64 triples draw a
     # clean one with certainty (at 70 % inliers (1 − 0.7³)⁶⁴ < 1e-10); full matching keeps its own.
@@ -185,7 +185,7 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     missed_agreement_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.5
     describe_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 3
     checks_between_frames: bool = True
-    align_every: Annotated[int, msgspec.Meta(ge=0, le=100)] = 5
+    align_every: Annotated[int, msgspec.Meta(ge=0, le=100)] = 3
     refine_every: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 3
     refine_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 0
     refine_max_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
