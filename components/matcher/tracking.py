@@ -233,14 +233,22 @@ class Tracks:
         return dataclasses.replace(self, anchor=frames, anchor_pixels=pixels)
 
     @classmethod
-    def of(cls, result: MatchResult, anchor: int = -1) -> Tracks:
-        distances = result.distances.astype(np.float64)
+    def found(cls, reference_indices: npt.NDArray[Any], pixels: FloatArray, size: npt.NDArray[Any],
+              angle: npt.NDArray[Any], octave: npt.NDArray[Any], distances: npt.NDArray[Any],
+              anchor: int = -1) -> Tracks:
+        """Tracks just found at these pixels: checked at their match's distance, missed by no re-anchoring,
+        anchored there in frame `anchor` (-1: no anchor image)."""
+        distances = np.asarray(distances, np.float64)
+        pixels = np.asarray(pixels, np.float64)
         n = len(distances)
-        pixels = result.pixels.astype(np.float64)
-        return cls(result.reference_indices.astype(np.int64), pixels,
-                   result.keypoint_size.astype(np.float32), result.keypoint_angle.astype(np.float32),
-                   result.keypoint_octave.astype(np.int32), distances, distances.copy(),
+        return cls(np.asarray(reference_indices, np.int64), pixels, np.asarray(size, np.float32),
+                   np.asarray(angle, np.float32), np.asarray(octave, np.int32), distances, distances.copy(),
                    np.zeros(n, np.int32), np.full(n, anchor, np.int64), pixels.copy())
+
+    @classmethod
+    def of(cls, result: MatchResult, anchor: int = -1) -> Tracks:
+        return cls.found(result.reference_indices, result.pixels, result.keypoint_size, result.keypoint_angle,
+                         result.keypoint_octave, result.distances, anchor)
 
     @classmethod
     def concatenate(cls, first: Tracks, second: Tracks) -> Tracks:
@@ -317,9 +325,7 @@ class TrackingMatcher:
         self._anchor_images: dict[int, tuple[npt.NDArray[np.uint8], int]] = {}
         self._anchors_made = 0
         self._frames = 0
-        # A top-up is a re-anchoring started early (top_up_in_background).
-        self._tops_up_by_reanchoring = settings.top_up_in_background
-        self._reanchor_due = False
+        self._reanchor_due = False  # a top-up asked for a re-anchoring (top_up_in_background)
 
     def reset(self) -> None:
         """Forget the tracks: the next frame is matched in full."""
@@ -343,9 +349,7 @@ class TrackingMatcher:
         u, v = np.meshgrid(np.linspace(0.3, 0.7, 4) * width, np.linspace(0.3, 0.7, 4) * height)
         n = u.size
         pixels = np.column_stack((u.ravel(), v.ravel()))
-        grid = Tracks(np.zeros(n, np.int64), pixels, np.full(n, 31.0, np.float32), np.zeros(n, np.float32),
-                      np.zeros(n, np.int32), np.zeros(n), np.zeros(n), np.zeros(n, np.int32),
-                      np.full(n, -1, np.int64), pixels.copy())
+        grid = Tracks.found(np.zeros(n), pixels, np.full(n, 31.0), np.zeros(n), np.zeros(n), np.zeros(n))
         followed, _ = self._follow(grid, gray, gray)
         self._checked(followed, gray)
         self.reset()
@@ -389,7 +393,8 @@ class TrackingMatcher:
 
     def between_frames(self) -> dict[str, float]:
         """The work the last frame's result did not wait for: its tracks' forward–backward and descriptor
-        checks (when due), then a finished re-anchoring's merge. Call it once the result is out; the next
+        checks (when due), a finished re-anchoring's merge, then (every refine_every-th tracked frame) each track
+        followed again from its anchor. Call it once the result is out; the next
         `match` calls it if nobody did (a second call does nothing). Returns its steps' seconds."""
         if self._between_done:
             return {}
@@ -490,13 +495,14 @@ class TrackingMatcher:
         topped_up = False
         detected = 0
         followed_count = len(tracks)
-        if len(tracks) < settings.top_up_below * self._full_count and self._tops_up_by_reanchoring:
-            self._reanchor_due = True  # full matching in its thread finds what the tracks lost; no frame waits
-        elif len(tracks) < settings.top_up_below * self._full_count:
-            extra, detected = self._detect_uncovered(tracks, gray)
-            if len(extra):
-                tracks = self._with_aligned(tracks, self._capped(extra, self._room(len(tracks))), gray)
-                topped_up = True
+        if len(tracks) < settings.top_up_below * self._full_count:
+            if settings.top_up_in_background:
+                self._reanchor_due = True  # full matching in its thread finds what the tracks lost; no frame waits
+            else:
+                extra, detected = self._detect_uncovered(tracks, gray)
+                if len(extra):
+                    tracks = self._with_aligned(tracks, self._capped(extra, self._room(len(tracks))), gray)
+                    topped_up = True
         searched = time.perf_counter()
         if len(tracks) < settings.min_tracks:
             return None
@@ -813,10 +819,7 @@ class TrackingMatcher:
             return _empty_tracks(), len(keypoints)
         distances, queries, trains = (np.array(column) for column in zip(*chosen.values()))
         arrays = keypoint_arrays([keypoints[q] for q in queries], self._top_up.settings, gray.shape)
-        extra = Tracks(trains.astype(np.int64), arrays["pixels"], arrays["size"], arrays["angle"],
-                       arrays["octave"], distances.astype(np.float64), distances.astype(np.float64),
-                       np.zeros(len(distances), np.int32), np.full(len(distances), -1, np.int64),
-                       arrays["pixels"].copy())
+        extra = Tracks.found(trains, arrays["pixels"], arrays["size"], arrays["angle"], arrays["octave"], distances)
         return extra, len(keypoints)
 
 
@@ -878,9 +881,7 @@ class _ReanchorJob:
 
 
 def _empty_tracks() -> Tracks:
-    return Tracks(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, np.float32), np.zeros(0, np.float32),
-                  np.zeros(0, np.int32), np.zeros(0), np.zeros(0), np.zeros(0, np.int32), np.zeros(0, np.int64),
-                  np.zeros((0, 2)))
+    return Tracks.found(np.zeros(0), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
 
 
 def _replace(result: MatchResult, **changes: Any) -> MatchResult:
