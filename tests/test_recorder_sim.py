@@ -210,6 +210,24 @@ def test_full_matching_on_the_recorded_frames_is_scored_beside_the_loops_own_pos
         assert errors["heading_deg_p99"] < 0.3, errors
 
 
+def test_a_replay_through_the_tracker_is_scored_on_the_same_frames(recorded_run: dict[str, object]) -> None:
+    """`objservo same-frames --replay [--tracking KEY=VALUE]`: the loop's column from the recorded frames run
+    again through the tracker. With tracking off the replay is full matching itself, frame for frame; with the
+    run's own settings it is as true as the recorded loop; a key the tracker does not have is refused."""
+    path = recorded_run["out"] / "run.mcap"  # type: ignore[operator]
+    untracked = compare_on_recording(path, {"enabled": False})
+    assert untracked["compared"] > 100 and untracked["only_loop_valid"] == untracked["only_full_valid"] == 0
+    errors = untracked["paired_errors"]
+    np.testing.assert_array_equal(errors[:, 0], errors[:, 1])
+    np.testing.assert_array_equal(errors[:, 2], errors[:, 3])
+    replayed = compare_on_recording(path, {})
+    assert replayed["loop_source"].startswith("replayed") and replayed["compared"] > 100
+    assert replayed["loop"]["position_mm_p50"] < 5.0 and replayed["loop"]["position_mm_p99"] < 15.0, replayed["loop"]
+    assert replayed["loop"]["heading_deg_p99"] < 0.3, replayed["loop"]
+    with pytest.raises(ValueError, match="no_such_key"):
+        compare_on_recording(path, {"no_such_key": 1})
+
+
 def _node_packages() -> Path:
     node_modules = NPM_CACHE / "node_modules"
     if all((node_modules / name.rsplit("@", 1)[0]).is_dir() for name in NPM_PACKAGES):

@@ -167,6 +167,12 @@ def _configure_same_frames(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("files", type=Path, nargs="+", metavar="FILE",
                         help="recordings with their configs attached (objservo sim's run.mcap)")
     parser.add_argument("--json", action="store_true", help="print one JSON document instead of the tables")
+    parser.add_argument("--replay", action="store_true",
+                        help="the loop's column from the recorded frames run again through the tracker (the run's "
+                             "settings, re-anchoring inline), not from the poses the loop recorded")
+    parser.add_argument("--tracking", action="append", default=[], metavar="KEY=VALUE",
+                        help="with --replay (implied): a matcher [tracking] setting changed for the replay, "
+                             "repeatable, e.g. --tracking align_every=0")
 
 
 def _run_same_frames(args: argparse.Namespace) -> int:
@@ -182,7 +188,8 @@ def _run_same_frames(args: argparse.Namespace) -> int:
     results = []
     for path in args.files:
         try:
-            comparison = compare_on_recording(path)
+            comparison = compare_on_recording(
+                path, _tracking_overrides(args.tracking) if args.replay or args.tracking else None)
         except (ValueError, OSError) as error:
             raise SystemExit(f"objservo same-frames: {error}") from None
         comparison["no_worse"] = no_worse(comparison)

@@ -19,6 +19,14 @@ neighbours' - the view changes little between them - and the loop's and full mat
 stay together). The loop is *worse* at a quantile when the whole interval is above zero, *better* when it
 is below, and the same within what the frames resolve otherwise.
 
+Replayed (`tracking`: `objservo same-frames --replay [--tracking KEY=VALUE ...]`), the loop's column is not
+the recorded poses but the same frames (those the loop answered, in order) run again through the tracker
+(`TrackingMatcher` with the run's matcher config, its [tracking] table changed by the given keys, and
+re-anchoring inline so that a replay is the same every time) and estimated: a tracker setting weighed on
+the very frames of a recorded run, against full matching on them, without recording again. The replay's
+tracker sees the frames at once, not at the camera's pace, and its re-anchoring is merged in the frame it
+started on; the recorded loop merged it some frames later.
+
 It is a pure function of the recordings: no process, no Zenoh, no clock.
 """
 
@@ -30,6 +38,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import numpy.typing as npt
 
@@ -39,6 +48,7 @@ from components.estimator.config import EstimatorConfig
 from components.estimator.node import PoseEstimator
 from components.matcher.config import MatcherConfig
 from components.matcher.core import FeatureMatcher, correspondences_message
+from components.matcher.tracking import TrackingMatcher, TrackingSettings
 from interfaces import messages as m
 from interfaces.calibration_file import pinhole_camera
 from interfaces.config import load_toml_config
@@ -48,8 +58,10 @@ from interfaces.reference_model import load_model
 _NEEDED = ("config/estimator.toml", "config/matcher.toml")
 
 
-def compare_on_recording(path: Path) -> dict[str, Any]:
-    """The loop's pose and full matching's pose on the same recorded frames, against the truth (module doc)."""
+def compare_on_recording(path: Path, tracking: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The loop's pose and full matching's pose on the same recorded frames, against the truth (module doc).
+    `tracking`: the loop's column replayed through the tracker with these [tracking] keys changed ({}: none);
+    None: the poses the loop recorded."""
     attachments = recorded_attachments(path)
     missing = [name for name in _NEEDED if name not in attachments]
     if missing:
@@ -64,6 +76,15 @@ def compare_on_recording(path: Path) -> dict[str, Any]:
         model = load_model(config_dir / Path(estimator_config.model).name)
     matcher = FeatureMatcher.for_model(model, matcher_config.matcher, matcher_config.alignment)
     estimator = PoseEstimator(model, estimator_config)
+    replay: tuple[TrackingMatcher, PoseEstimator] | None = None
+    if tracking is not None:
+        try:
+            settings = msgspec.convert({**msgspec.to_builtins(matcher_config.tracking), **tracking,
+                                        "reanchor_in_background": False}, TrackingSettings)
+        except msgspec.ValidationError as error:
+            raise ValueError(f"tracking settings: {error}") from None
+        replay = (TrackingMatcher(FeatureMatcher.for_model(model, matcher_config.matcher, matcher_config.alignment),
+                                  settings), PoseEstimator(model, estimator_config))
 
     # First pass: what the loop estimated, and the truths (small); the images are read in the second.
     loop_poses: dict[int, m.RelativePoseEstimate] = {}
@@ -80,6 +101,8 @@ def compare_on_recording(path: Path) -> dict[str, Any]:
     for topic, message in recorded_messages(path, ("camera/image", "camera/calibration")):
         if topic == "camera/calibration":
             estimator.set_calibration(message)  # type: ignore[arg-type]
+            if replay is not None:
+                replay[1].set_calibration(message)  # type: ignore[arg-type]
             camera = pinhole_camera(message)  # type: ignore[arg-type]
             continue
         assert isinstance(message, m.Image)
@@ -88,26 +111,44 @@ def compare_on_recording(path: Path) -> dict[str, Any]:
         if recorded is None or camera is None:
             continue  # a frame the loop skipped (latest-only) or before the calibration: nothing to compare
         frames += 1
+        loop_pose: m.RelativePoseEstimate | None = recorded if recorded.valid else None
+        if replay is not None:
+            loop_pose = _replayed(replay, image_array(message), camera, model, message, stamp)
         result = matcher.match(image_array(message), camera)
         correspondences = correspondences_message(result, model, message, m.Header, stamp)
         estimate, problem = estimator.estimate(correspondences)
-        if estimate is None or not recorded.valid:
-            only_loop += int(recorded.valid)
+        if estimate is None or loop_pose is None:
+            only_loop += int(loop_pose is not None)
             only_full += int(estimate is not None)
-            neither += int(estimate is None and not recorded.valid)
+            neither += int(estimate is None and loop_pose is None)
             continue
-        loop.add_pose(recorded)
+        loop.add_pose(loop_pose)
         full.add_pose(estimator.pose_message(correspondences.header, correspondences, estimate, problem))
     loop_errors, full_errors = loop.estimate_error_summary(), full.estimate_error_summary()
     for summary in (loop_errors, full_errors):
         summary.pop("worst", None)
     # Both scores took a pose on exactly the same frames, in the same order: row i is one frame.
     loop_rows, full_rows = (np.array(score.estimate_errors).reshape(-1, 2) for score in (loop, full))
-    return {"recording": str(path), "frames": frames, "compared": loop_errors["samples"],
+    return {"recording": str(path), "loop_source": "recorded" if tracking is None else f"replayed, tracking {tracking}",
+            "frames": frames, "compared": loop_errors["samples"],
             "only_loop_valid": only_loop, "only_full_valid": only_full, "neither_valid": neither,
             "loop": loop_errors, "full": full_errors,
             "paired_errors": np.column_stack((loop_rows[:, 0] * 1e3, full_rows[:, 0] * 1e3,
                                               np.degrees(loop_rows[:, 1]), np.degrees(full_rows[:, 1])))}
+
+
+def _replayed(replay: tuple[TrackingMatcher, PoseEstimator], image: npt.NDArray[Any], camera: Any,
+              model: Any, message: m.Image, stamp: int) -> m.RelativePoseEstimate | None:
+    """The pose of one frame through the replayed tracker, as the matcher node and estimator would give it
+    (None: no pose)."""
+    tracker, estimator = replay
+    result = tracker.match(image, camera)
+    correspondences = correspondences_message(result, model, message, m.Header, stamp)
+    tracker.between_frames()  # as the node does once the frame is published
+    estimate, problem = estimator.estimate(correspondences)
+    if estimate is None:
+        return None
+    return estimator.pose_message(correspondences.header, correspondences, estimate, problem)
 
 
 def no_worse(comparison: dict[str, Any]) -> bool:
@@ -190,7 +231,8 @@ def format_markdown(comparisons: list[dict[str, Any]]) -> str:
     lines = ["| run | pose | position p50 / p99 mm | heading p50 / p99 ° | frames |", "|---|---|---|---|---|"]
     for comparison in comparisons:
         name = Path(comparison["recording"]).parent.name
-        for label, key in (("in the loop", "loop"), ("full matching, same frames", "full")):
+        loop_label = "in the loop" if comparison.get("loop_source", "recorded") == "recorded" else "tracking, replayed"
+        for label, key in ((loop_label, "loop"), ("full matching, same frames", "full")):
             e = comparison[key]
             lines.append(f"| {name} | {label} | {_f(e['position_mm_p50'])} / {_f(e['position_mm_p99'])} | "
                          f"{_f(e['heading_deg_p50'], 3)} / {_f(e['heading_deg_p99'], 3)} | {e['samples']} |")

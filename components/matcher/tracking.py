@@ -148,9 +148,9 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     refine_max_px: a track that step would move further keeps its pixel.
     refine_max_age: ... and a track anchored more than this many frames ago is not followed from there (the
         view has changed too much for one translation step to compare the two patches fairly).
-    Replays of the shipped scenarios (module doc of bench.py; 180 frames each) at re-anchoring every 20
-    frames without either: pixel error p99 1.05–1.12 px; with align_every 3 and refine_every 3 at re-anchoring
-    every 60: 0.57–0.75 px (full matching 0.53–0.70), at less CPU (components/matcher/README.md).
+    `objservo bench matcher --scene sim --only-tracking` (120 frames of each shipped scenario): the tracks'
+    pixel error p99 0.17–1.37 px without either and re-anchoring every 15 frames (912218d), 0.13–0.84 px
+    with both and every 90 (full matching 0.14–0.76 px; components/matcher/README.md).
     """
 
     enabled: bool = True
