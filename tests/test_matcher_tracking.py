@@ -15,7 +15,14 @@ from components.matcher import synthetic
 from components.matcher.core import FeatureMatcher, MatchMode, MatchResult
 from components.matcher.subpixel import AlignmentSettings
 from components.matcher.teach.core import TeachSettings, teach_with_depth
-from components.matcher.tracking import TrackingMatcher, TrackingSettings, apply_gain_stretch, spread_subset
+from components.matcher.tracking import (
+    FrameRate,
+    TrackingMatcher,
+    TrackingSettings,
+    apply_gain_stretch,
+    frames_at,
+    spread_subset,
+)
 from interfaces.calibration_file import calibration_message, pinhole_camera
 from interfaces.features import FeatureSettings, normalize_gain
 from interfaces.frames import RelativePose
@@ -238,6 +245,53 @@ def test_reanchoring_merges_full_matching_every_n_frames_without_a_full_frame(mo
     results = [tracker.match(image, CAMERA) for image in images[:16]]
     assert [k for k, r in enumerate(results) if r.mode is MatchMode.FULL] == [0]
     assert [k for k, r in enumerate(results) if r.reanchored] == [5, 10, 15]
+
+
+@pytest.mark.parametrize(("frame_rate_hz", "reanchored", "checked"), [
+    (None, [5, 10, 15], [3, 6, 9, 12, 15]),  # no stamps: the counts as set
+    (30.0, [5, 10, 15], [3, 6, 9, 12, 15]),  # the rate they are set at
+    (60.0, [10], [6, 12]),  # twice the rate: twice the frames, as long in time
+])
+def test_frame_counts_are_camera_time_at_the_rate_the_stamps_say(model, trajectory, frame_rate_hz,  # noqa: ANN001
+                                                                 reanchored, checked) -> None:
+    _, images = trajectory
+    tracker = TrackingMatcher(FeatureMatcher.for_model(model), TrackingSettings(
+        reanchor_frames=5, reanchor_in_background=False, frame_counts_at_hz=30.0))
+    frames_checked: list[int] = []
+    describe = tracker._check_descriptors  # noqa: SLF001 - which frames the descriptor check ran after
+
+    def spy(tracks, gray):  # noqa: ANN001, ANN202
+        frames_checked.append(frame)
+        return describe(tracks, gray)
+
+    tracker._check_descriptors = spy  # type: ignore[method-assign]  # noqa: SLF001
+    results = []
+    for frame, image in enumerate(images[:16]):
+        stamp = None if frame_rate_hz is None else 100.0 + frame / frame_rate_hz
+        results.append(tracker.match(image, CAMERA, stamp))
+        tracker.between_frames()
+    assert [k for k, r in enumerate(results) if r.mode is MatchMode.FULL] == [0]
+    assert [k for k, r in enumerate(results) if r.reanchored] == reanchored
+    assert frames_checked == checked
+
+
+def test_frames_at_keeps_a_period_as_long_in_time() -> None:
+    assert frames_at(3, 60.0, 30.0) == 6 and frames_at(90, 60.0, 30.0) == 180 and frames_at(30, 15.0, 30.0) == 15
+    assert frames_at(3, 5.0, 30.0) == 1  # never below one frame
+    assert frames_at(0, 60.0, 30.0) == 0  # off stays off
+    assert frames_at(3, None, 30.0) == 3 and frames_at(3, 60.0, 0.0) == 3  # rate unknown, or scaling off
+
+
+def test_frame_rate_is_the_median_interval_and_starts_again_when_stamps_go_back() -> None:
+    rate = FrameRate()
+    for k in range(3):
+        rate.add(10.0 + k / 60)
+    assert rate.hz is None  # two intervals are no estimate yet
+    for k in (3, 4, 6, 7, 8, 10, 11):  # frames 5 and 9 dropped: twice the interval, twice
+        rate.add(10.0 + k / 60)
+    assert rate.hz == pytest.approx(60.0)
+    rate.add(1.0)  # a replay started again
+    assert rate.hz is None
 
 
 def test_reanchoring_drops_drifted_tracks_and_puts_their_points_back_where_they_are(model, trajectory) -> None:  # noqa: ANN001

@@ -142,7 +142,7 @@ def _replayed(replay: tuple[TrackingMatcher, PoseEstimator], image: npt.NDArray[
     """The pose of one frame through the replayed tracker, as the matcher node and estimator would give it
     (None: no pose)."""
     tracker, estimator = replay
-    result = tracker.match(image, camera)
+    result = tracker.match(image, camera, stamp * 1e-9)  # its stamp, as the node passes it
     correspondences = correspondences_message(result, model, message, m.Header, stamp)
     tracker.between_frames()  # as the node does once the frame is published
     estimate, problem = estimator.estimate(correspondences)

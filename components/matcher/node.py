@@ -110,7 +110,8 @@ def _serve(matcher: TrackingMatcher, model: ReferenceModel, config: MatcherConfi
                 camera = cameras[key] = pinhole_camera(calibration)
             matching = time.monotonic_ns()
             try:
-                result = matcher.match(image_array(image), camera)
+                result = matcher.match(image_array(image), camera,
+                                       (image.header.source_stamp_ns or image.header.stamp_ns) * 1e-9)
             except Exception:  # noqa: BLE001 - one frame's failure must not end the matcher (it did: seed 9)
                 node.count("errors")
                 node.log.exception("matching failed on this frame; starting again from full matching")

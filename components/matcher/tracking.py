@@ -69,7 +69,16 @@ the best of every cell of a grid, then the second best, ...).  A frame's cost
 grows with its tracks, and so does the pose's accuracy: the default bounds a
 richer scene's cost without thinning the shipped ones (which have up to ~330).
 
-`TrackingMatcher.match(image, camera)` returns the same `MatchResult` as full
+**Frame counts are camera time.**  The periods above (`forward_backward_every`,
+`describe_every`, `refine_every`, `reanchor_frames`, `refine_max_age`) are set in
+frames at `frame_counts_at_hz` (30, where they were measured); given the frames'
+stamps the tracker measures the camera's rate and scales them to it, so at 60
+frames/s a check comes every 6th frame: as often in time, over the same motion,
+which is what decides what a check catches and how far a track can slide
+between two.  Counted per frame instead, a 60 frames/s camera would pay twice
+the checks' and re-anchorings' CPU a second for nothing.
+
+`TrackingMatcher.match(image, camera, stamp_s)` returns the same `MatchResult` as full
 matching, with `mode` saying which path made it and `tracked` how many of its
 matches were followed.  It knows nothing of Zenoh: the node (node.py) calls it.
 """
@@ -79,6 +88,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import time
+from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Annotated, Any
@@ -148,6 +158,9 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     refine_max_px: a track that step would move further keeps its pixel.
     refine_max_age: ... and a track anchored more than this many frames ago is not followed from there (the
         view has changed too much for one translation step to compare the two patches fairly).
+    frame_counts_at_hz: the frame counts above (forward_backward_every, describe_every, refine_every,
+        reanchor_frames, refine_max_age) are at this camera rate; at another (measured from the frames'
+        stamps) they are scaled to it, as long in time (frames_at); 0: counted as given at any rate.
     `objservo bench matcher --scene sim --only-tracking` (120 frames of each shipped scenario): the tracks'
     pixel error p99 0.17–1.37 px without either and re-anchoring every 15 frames (912218d), 0.13–0.84 px
     with both and every 90 (full matching 0.14–0.76 px; components/matcher/README.md).
@@ -190,6 +203,53 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     refine_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 0
     refine_max_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
     refine_max_age: Annotated[int, msgspec.Meta(ge=1, le=100000)] = 30
+    frame_counts_at_hz: Annotated[float, msgspec.Meta(ge=0.0, le=10000.0)] = 30.0
+
+
+def frames_at(frames: int, frame_rate_hz: float | None, counted_at_hz: float) -> int:
+    """A period of `frames` frames at `counted_at_hz`, in frames at `frame_rate_hz`: as long in time, at least
+    one frame; 0 (off) stays 0, and so does every count when either rate is unknown or 0."""
+    if frames == 0 or not frame_rate_hz or not counted_at_hz:
+        return frames
+    return max(1, round(frames * frame_rate_hz / counted_at_hz))
+
+
+class FrameRate:
+    """The camera's frame rate from the stamps of the frames seen: the median interval of the last few
+    (a dropped frame or a late one does not move it); a stamp that goes back (a replay, a restart) starts
+    the estimate again."""
+
+    def __init__(self, intervals: int = 15) -> None:
+        self._stamps: deque[float] = deque(maxlen=intervals + 1)
+
+    def add(self, stamp_s: float) -> None:
+        if self._stamps and stamp_s <= self._stamps[-1]:
+            self._stamps.clear()
+        self._stamps.append(stamp_s)
+
+    @property
+    def hz(self) -> float | None:
+        """None until three intervals were seen."""
+        if len(self._stamps) < 4:
+            return None
+        return 1.0 / float(np.median(np.diff(np.asarray(self._stamps))))
+
+
+@dataclass(frozen=True)
+class _Periods:
+    """The frame counts of TrackingSettings at the camera's measured rate (frames_at)."""
+
+    forward_backward_every: int
+    describe_every: int
+    refine_every: int
+    reanchor_frames: int
+    refine_max_age: int
+
+    @classmethod
+    def of(cls, settings: TrackingSettings, frame_rate_hz: float | None) -> _Periods:
+        return cls(**{name: frames_at(getattr(settings, name), frame_rate_hz, settings.frame_counts_at_hz)
+                      for name in ("forward_backward_every", "describe_every", "refine_every", "reanchor_frames",
+                                   "refine_max_age")})
 
 
 @dataclass(frozen=True)
@@ -326,6 +386,8 @@ class TrackingMatcher:
         self._anchors_made = 0
         self._frames = 0
         self._reanchor_due = False  # a top-up asked for a re-anchoring (top_up_in_background)
+        self._frame_rate = FrameRate()
+        self.periods = _Periods.of(settings, None)  # the frame counts at the camera's rate, this frame
 
     def reset(self) -> None:
         """Forget the tracks: the next frame is matched in full."""
@@ -359,8 +421,9 @@ class TrackingMatcher:
     def tracking(self) -> bool:
         return self._tracks is not None and len(self._tracks) > 0
 
-    def match(self, image: npt.NDArray[Any], camera: Any) -> MatchResult:
-        """The correspondences of one frame (see the module doc for which path makes them)."""
+    def match(self, image: npt.NDArray[Any], camera: Any, stamp_s: float | None = None) -> MatchResult:
+        """The correspondences of one frame (see the module doc for which path makes them); `stamp_s`: its
+        camera stamp, whose intervals give the rate the frame counts are scaled to (None: counted as set)."""
         start = time.perf_counter()
         gray = self._preprocess(image)
         preprocessed = time.perf_counter()
@@ -375,6 +438,9 @@ class TrackingMatcher:
         self.between_frames()
         self._frames += 1
         self._between_done = False
+        if stamp_s is not None:
+            self._frame_rate.add(stamp_s)
+            self.periods = _Periods.of(settings, self._frame_rate.hz)
         merged, self._merged = self._merged, False
         if settings.enabled and self.tracking and self._previous is not None:
             result = self._track(gray, camera, time.perf_counter())
@@ -382,7 +448,7 @@ class TrackingMatcher:
             self._job = None
             result = self._full(image, camera, start, gray)
         else:
-            due = self._reanchor_due or (settings.reanchor_frames > 0 and self._since_full >= settings.reanchor_frames)
+            due = self._reanchor_due or (self.periods.reanchor_frames > 0 and self._since_full >= self.periods.reanchor_frames)
             if due and self._job is None:
                 self._start_reanchor(image, camera, gray)
             # A tracked frame's steps: the preprocessing came before `track`.
@@ -406,7 +472,7 @@ class TrackingMatcher:
         checked = time.perf_counter()
         self._merged = self._merge_reanchor() or self._merged
         merged = time.perf_counter()
-        every = self.settings.refine_every
+        every = self.periods.refine_every
         if every and self._tracks is not None and self._previous is not None and self._tracked_frames % every == 0:
             self._tracks = self._refined(self._tracks, self._previous)
         self._forget_anchors()
@@ -434,7 +500,7 @@ class TrackingMatcher:
         pixels = tracks.pixels.copy()
         for anchor in np.unique(tracks.anchor).tolist():
             image, frame = self._anchor_images.get(anchor, (None, 0))
-            if image is None or image is gray or self._frames - frame > self.settings.refine_max_age:
+            if image is None or image is gray or self._frames - frame > self.periods.refine_max_age:
                 continue
             rows = np.flatnonzero(tracks.anchor == anchor)
             moved, ok = self._flow(tracks.anchor_pixels[rows], image, gray, initial=pixels[rows],
@@ -482,8 +548,8 @@ class TrackingMatcher:
         assert self._tracks is not None and self._previous is not None
         settings = self.settings
         self._tracked_frames += 1
-        round_trip = self._tracked_frames % settings.forward_backward_every == 0
-        describe_now = self._tracked_frames % settings.describe_every == 0
+        round_trip = self._tracked_frames % self.periods.forward_backward_every == 0
+        describe_now = self._tracked_frames % self.periods.describe_every == 0
         later = settings.checks_between_frames
         tracks, started_at = self._follow(self._tracks, self._previous, gray, round_trip=round_trip and not later)
         followed = time.perf_counter()
