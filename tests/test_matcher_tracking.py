@@ -7,6 +7,8 @@ in a view is the projection at the view's known pose (synthetic.project).
 
 from __future__ import annotations
 
+import dataclasses
+
 import msgspec
 import numpy as np
 import pytest
@@ -184,6 +186,45 @@ def occluded(image: np.ndarray, box: tuple[int, int, int, int], seed: int) -> np
     covered = image.copy()
     covered[y0:y1, x0:x1] = np.kron(texture, np.ones((6, 6), np.uint8))[:y1 - y0, :x1 - x0]
     return covered
+
+
+def test_a_track_that_will_not_align_at_a_check_keeps_its_pixel_and_its_anchor(model, trajectory) -> None:  # noqa: ANN001
+    """The descriptor check just said it is its point: alignment failing (an oblique view, a patch half off
+    the object) leaves it where the flow put it, anchored where it was, not dropped as an unaligned
+    detection is."""
+    _, images = trajectory
+    settings = TrackingSettings(align_every=1, describe_every=1, forward_backward_every=1000, reanchor_frames=0,
+                                refine_every=0)
+    tracker = TrackingMatcher(FeatureMatcher.for_model(model), settings)
+    tracker.match(images[0], CAMERA)
+    tracker.match(images[1], CAMERA)
+    tracker.between_frames()
+    aligner = tracker.matcher.aligner
+    assert aligner is not None
+    real_align = aligner.align
+    refused: list[np.ndarray] = []
+
+    def align_but_refuse_a_third(gray, reference_indices, pixels, only=None):  # noqa: ANN001, ANN202
+        alignment = real_align(gray, reference_indices, pixels, only=only)
+        refuse = reference_indices % 3 == 0  # a third: most still align, so an unaligned one would be left out
+        refused.append(np.asarray(reference_indices)[refuse & alignment.aligned])
+        pixels_out = np.where(refuse[:, None], pixels, alignment.pixels)
+        return dataclasses.replace(alignment, pixels=pixels_out, aligned=alignment.aligned & ~refuse)
+
+    aligner.align = align_but_refuse_a_third  # type: ignore[method-assign]
+    tracker.match(images[2], CAMERA)
+    before = tracker._tracks  # noqa: SLF001 - frame 2's tracks, before their check
+    assert before is not None
+    tracker.between_frames()
+    after = tracker._tracks  # noqa: SLF001
+    assert after is not None and len(refused) == 1 and len(refused[0]) > 10
+    described = tracker._check_descriptors(before, tracker._preprocess(images[2]))  # noqa: SLF001
+    # Every track the descriptor check keeps stays, the refused ones with them, at their pixels, unanchored here.
+    np.testing.assert_array_equal(after.reference_indices, described.reference_indices)
+    rows = np.isin(after.reference_indices, refused[0])
+    assert rows.sum() == len(refused[0])
+    np.testing.assert_array_equal(after.pixels[rows], described.pixels[rows])
+    np.testing.assert_array_equal(after.anchor[rows], described.anchor[rows])
 
 
 @pytest.mark.parametrize("forward_backward_every", [1, 3])
@@ -483,8 +524,6 @@ def test_a_reanchoring_whose_points_are_all_lost_on_the_way_leaves_the_tracks_as
 
 def _only(result: MatchResult, keep: np.ndarray) -> MatchResult:
     """A full matching's result with only the matches `keep` says: what a detection that missed the rest finds."""
-    import dataclasses
-
     return dataclasses.replace(result, reference_indices=result.reference_indices[keep], pixels=result.pixels[keep],
                                normalized=result.normalized[keep], distances=result.distances[keep],
                                keypoint_size=result.keypoint_size[keep], keypoint_angle=result.keypoint_angle[keep],

@@ -26,7 +26,8 @@ costs a few milliseconds:
    tracks' region is most of a tracked frame's cost); between, the
    verification guards every frame.  Each check also aligns every
    `align_every`-th model point's track onto its taught patch (subpixel.py),
-   in turn, and that frame becomes the track's anchor (step 7).
+   in turn, and that frame becomes the track's anchor (step 7); a track that
+   will not align keeps its pixel and anchor (the descriptor check kept it).
 3. **Verify** the tracks geometrically exactly as full matching does
    (planar-motion RANSAC against the model's normalised points, geometry.py).
 4. **Top up** when fewer than `top_up_below` × the tracks of the last full
@@ -774,9 +775,12 @@ class TrackingMatcher:
             return tracks
         due = (tracks.reference_indices + turn) % self.settings.align_every == 0
         alignment = aligner.align(gray, tracks.reference_indices, tracks.pixels, only=due)
-        kept = alignment.kept(self.matcher.settings.min_matches, self.matcher.alignment.min_aligned_fraction)
-        # An aligned track is on its point: this frame is its anchor now.
-        return tracks.moved_to(alignment.pixels).anchored(self._anchor_in(gray), alignment.aligned).subset(kept)
+        # An aligned track is on its point: this frame is its anchor now. One that will not align keeps its
+        # pixel and its anchor, not dropped as an unaligned detection is: the descriptor check has just said it
+        # is its point, and alignment fails most at the most oblique views, on the far points that alone fix
+        # the heading there (dropped, start_right's heading p99 in the loop was 0.160 deg against full
+        # matching's 0.128, kept 0.116: objservo same-frames --replay, 3 x 5 recordings at add66dc).
+        return tracks.moved_to(alignment.pixels).anchored(self._anchor_in(gray), alignment.aligned)
 
     def _with_aligned(self, tracks: Tracks, extra: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
         """The tracks and beside them the new ones aligned onto their taught patches, those that would not align
