@@ -188,10 +188,10 @@ def occluded(image: np.ndarray, box: tuple[int, int, int, int], seed: int) -> np
     return covered
 
 
-def test_a_track_that_will_not_align_at_a_check_keeps_its_pixel_and_its_anchor(model, trajectory) -> None:  # noqa: ANN001
-    """The descriptor check just said it is its point: alignment failing (an oblique view, a patch half off
-    the object) leaves it where the flow put it, anchored where it was, not dropped as an unaligned
-    detection is."""
+def test_a_check_aligns_the_tracks_and_describes_only_those_that_will_not_align(model, trajectory) -> None:  # noqa: ANN001
+    """A track that fits its taught patch is its point: put back on it and anchored there. One that will not
+    align (an oblique view, a patch half off the object) is described at its pixel: kept there, with its
+    anchor, if it still looks like its model point, not dropped as an unaligned detection is."""
     _, images = trajectory
     settings = TrackingSettings(align_every=1, describe_every=1, forward_backward_every=1000, reanchor_frames=0,
                                 refine_every=0)
@@ -202,12 +202,14 @@ def test_a_track_that_will_not_align_at_a_check_keeps_its_pixel_and_its_anchor(m
     aligner = tracker.matcher.aligner
     assert aligner is not None
     real_align = aligner.align
-    refused: list[np.ndarray] = []
+    outcome: dict[str, np.ndarray] = {}
 
     def align_but_refuse_a_third(gray, reference_indices, pixels, only=None):  # noqa: ANN001, ANN202
         alignment = real_align(gray, reference_indices, pixels, only=only)
-        refuse = reference_indices % 3 == 0  # a third: most still align, so an unaligned one would be left out
-        refused.append(np.asarray(reference_indices)[refuse & alignment.aligned])
+        refuse = reference_indices % 3 == 0
+        outcome["refused"] = np.asarray(reference_indices)[refuse]
+        outcome["aligned"] = np.asarray(reference_indices)[alignment.aligned & ~refuse]
+        outcome["aligned_pixels"] = alignment.pixels[alignment.aligned & ~refuse]
         pixels_out = np.where(refuse[:, None], pixels, alignment.pixels)
         return dataclasses.replace(alignment, pixels=pixels_out, aligned=alignment.aligned & ~refuse)
 
@@ -217,14 +219,23 @@ def test_a_track_that_will_not_align_at_a_check_keeps_its_pixel_and_its_anchor(m
     assert before is not None
     tracker.between_frames()
     after = tracker._tracks  # noqa: SLF001
-    assert after is not None and len(refused) == 1 and len(refused[0]) > 10
-    described = tracker._check_descriptors(before, tracker._preprocess(images[2]))  # noqa: SLF001
-    # Every track the descriptor check keeps stays, the refused ones with them, at their pixels, unanchored here.
-    np.testing.assert_array_equal(after.reference_indices, described.reference_indices)
-    rows = np.isin(after.reference_indices, refused[0])
-    assert rows.sum() == len(refused[0])
-    np.testing.assert_array_equal(after.pixels[rows], described.pixels[rows])
-    np.testing.assert_array_equal(after.anchor[rows], described.anchor[rows])
+    assert after is not None and len(outcome["refused"]) > 10 and len(outcome["aligned"]) > 10
+    refused = before.subset(np.isin(before.reference_indices, outcome["refused"]))
+    described = tracker._check_descriptors(refused, tracker._preprocess(images[2]))  # noqa: SLF001
+    assert 0 < len(described)
+    # The refused ones the descriptor check keeps stay where the flow put them, anchored where they were.
+    rows = np.isin(after.reference_indices, outcome["refused"])
+    np.testing.assert_array_equal(after.reference_indices[rows], described.reference_indices)
+    np.testing.assert_array_equal(after.pixels[rows], described.pixels)
+    np.testing.assert_array_equal(after.anchor[rows], described.anchor)
+    # Every aligned one stays, at its aligned pixel, anchored in this frame: none of them was described.
+    aligned_rows = np.isin(after.reference_indices, outcome["aligned"])
+    assert aligned_rows.sum() == len(outcome["aligned"])
+    np.testing.assert_array_equal(after.pixels[aligned_rows], outcome["aligned_pixels"])
+    assert len(np.unique(after.anchor[aligned_rows])) == 1 and not np.isin(after.anchor[aligned_rows], before.anchor).any()
+    # In the tracks' own order.
+    order = {index: k for k, index in enumerate(before.reference_indices.tolist())}
+    assert [order[i] for i in after.reference_indices.tolist()] == sorted(order[i] for i in after.reference_indices.tolist())
 
 
 @pytest.mark.parametrize("forward_backward_every", [1, 3])

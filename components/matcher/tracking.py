@@ -16,18 +16,17 @@ costs a few milliseconds:
    default it runs with the descriptor check (step 2), between frames (below),
    and the verification (step 3) guards every frame.
 2. **Check each track against its model point**, not against the previous
-   frame: the point is described again at its tracked position (no detection:
-   the descriptor is computed at that pixel with the size, angle and pyramid
-   level of the keypoint that matched it) and kept only if that descriptor is
-   within `max_descriptor_distance` of the model's.  A track that slides off
-   its corner (drift) stops looking like its model point and is dropped, so
-   drift cannot accumulate: every surviving track is tied to the model.  It
-   runs on every `describe_every`-th tracked frame (ORB's pyramid over the
-   tracks' region is most of a tracked frame's cost); between, the
-   verification guards every frame.  Each check also aligns every
-   `align_every`-th model point's track onto its taught patch (subpixel.py),
-   in turn, and that frame becomes the track's anchor (step 7); a track that
-   will not align keeps its pixel and anchor (the descriptor check kept it).
+   frame, on every `describe_every`-th tracked frame (between, the verification
+   guards every frame): first it is aligned onto its taught patch
+   (subpixel.py; every `align_every`-th model point's in turn, by default all):
+   a track that fits its taught patch within `max_shift_px` is its point, is
+   put back on it, and that frame becomes its anchor (step 7).  One that will
+   not align is described again at its tracked position (no detection: the
+   descriptor is computed at that pixel with the size, angle and pyramid level
+   of the keypoint that matched it) and kept, at its pixel and anchor, only if
+   that descriptor is within `max_descriptor_distance` of the model's.  A track
+   that slides off its corner (drift) fits neither and is dropped, so drift
+   cannot accumulate: every surviving track is tied to the model.
 3. **Verify** the tracks geometrically exactly as full matching does
    (planar-motion RANSAC against the model's normalised points, geometry.py).
 4. **Top up** when fewer than `top_up_below` × the tracks of the last full
@@ -146,12 +145,13 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     max_missed_reanchors: a track a re-anchoring did not find stays for this many re-anchorings in a row
         (0: re-anchoring replaces the tracks); missed_agreement_px: ... while the tracks it did find
         are this close to where it found them, at the median (TrackingMatcher._with_missed).
-    describe_every: the descriptor check (step 2) runs on every this-many-th tracked frame (1: every
-        frame); between, the verification guards each frame.
+    describe_every: the check (step 2: alignment, and the descriptor for the tracks not aligned) runs on
+        every this-many-th tracked frame (1: every frame); between, the verification guards each frame.
     align_every: each check aligns the tracks of every this-many-th model point onto their taught
-        patches (subpixel.py), in turn by model index, and an aligned track is anchored in that frame: each
-        track is put back on its point every align_every × describe_every tracked frames (9 by default) as
-        well as at every re-anchoring (whose full matching aligns its matches); 0: only there.
+        patches (subpixel.py), in turn by model index (1: all), and an aligned track is anchored in that frame:
+        each track is put back on its point every align_every × describe_every tracked frames (3 by default) as
+        well as at every re-anchoring (whose full matching aligns its matches); the others, and those that will
+        not align, are described instead; 0: only re-anchoring aligns, every check describes.
     refine_every: on every this-many-th tracked frame, between frames, each track is followed again from its
         anchor frame (where a detection or an alignment put it on its point) straight to the frame, starting
         where the frame-to-frame steps took it: their sum drifts, one step from the anchor does not (0: off).
@@ -199,7 +199,7 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     missed_agreement_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.5
     describe_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 3
     checks_between_frames: bool = True
-    align_every: Annotated[int, msgspec.Meta(ge=0, le=100)] = 3
+    align_every: Annotated[int, msgspec.Meta(ge=0, le=100)] = 1
     refine_every: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 3
     refine_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 0
     refine_max_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
@@ -764,23 +764,29 @@ class TrackingMatcher:
         return moved, ok
 
     def _checked(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
-        """The descriptor check, then the survivors whose turn it is (align_every) aligned onto their taught
-        patches (subpixel.py): Lucas–Kanade follows a pixel, not the point, so a track would keep the offset
-        it was found with and gather more; alignment puts it back on its point."""
+        """Each track against its model point: those whose turn it is (align_every) aligned onto their taught
+        patches (subpixel.py), the others and those that will not align described at their pixel (the
+        descriptor check). Lucas–Kanade follows a pixel, not the point, so a track would keep the offset it
+        was found with and gather more; alignment puts it back on its point, and a track that fits its taught
+        patch within max_shift_px is its point: describing it too would only cost the ORB pyramid."""
         self._checks += 1
-        turn = self._checks
-        tracks = self._check_descriptors(tracks, gray)
         aligner = self.matcher.aligner
         if aligner is None or len(tracks) == 0 or self.settings.align_every == 0:
-            return tracks
-        due = (tracks.reference_indices + turn) % self.settings.align_every == 0
+            return self._check_descriptors(tracks, gray)
+        due = (tracks.reference_indices + self._checks) % self.settings.align_every == 0
         alignment = aligner.align(gray, tracks.reference_indices, tracks.pixels, only=due)
         # An aligned track is on its point: this frame is its anchor now. One that will not align keeps its
-        # pixel and its anchor, not dropped as an unaligned detection is: the descriptor check has just said it
-        # is its point, and alignment fails most at the most oblique views, on the far points that alone fix
-        # the heading there (dropped, start_right's heading p99 in the loop was 0.160 deg against full
-        # matching's 0.128, kept 0.116: objservo same-frames --replay, 3 x 5 recordings at add66dc).
-        return tracks.moved_to(alignment.pixels).anchored(self._anchor_in(gray), alignment.aligned)
+        # pixel and its anchor if the descriptor check keeps it, not dropped as an unaligned detection is:
+        # alignment fails most at the most oblique views, on the far points that alone fix the heading there
+        # (dropped, start_right's heading p99 in the loop was 0.160 deg against full matching's 0.128, kept
+        # 0.116: objservo same-frames --replay, 3 x 5 recordings at add66dc).
+        tracks = tracks.moved_to(alignment.pixels).anchored(self._anchor_in(gray), alignment.aligned)
+        aligned, rest = np.flatnonzero(alignment.aligned), np.flatnonzero(~alignment.aligned)
+        described = self._check_descriptors(tracks.subset(rest), gray)  # in rest's order
+        kept_rest = rest[np.isin(tracks.reference_indices[rest], described.reference_indices)]
+        # Back in the tracks' own order: a check drops tracks, it does not sort them.
+        order = np.argsort(np.concatenate((aligned, kept_rest)), kind="stable")
+        return Tracks.concatenate(tracks.subset(aligned), described).subset(order)
 
     def _with_aligned(self, tracks: Tracks, extra: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
         """The tracks and beside them the new ones aligned onto their taught patches, those that would not align
