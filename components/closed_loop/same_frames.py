@@ -114,16 +114,14 @@ def compare_on_recording(path: Path, tracking: dict[str, Any] | None = None) -> 
         loop_pose: m.RelativePoseEstimate | None = recorded if recorded.valid else None
         if replay is not None:
             loop_pose = _replayed(replay, image_array(message), camera, model, message, stamp)
-        result = matcher.match(image_array(message), camera)
-        correspondences = correspondences_message(result, model, message, m.Header, stamp)
-        estimate, problem = estimator.estimate(correspondences)
-        if estimate is None or loop_pose is None:
+        full_pose = _pose(estimator, matcher.match(image_array(message), camera), model, message, stamp)
+        if full_pose is None or loop_pose is None:
             only_loop += int(loop_pose is not None)
-            only_full += int(estimate is not None)
-            neither += int(estimate is None and loop_pose is None)
+            only_full += int(full_pose is not None)
+            neither += int(full_pose is None and loop_pose is None)
             continue
         loop.add_pose(loop_pose)
-        full.add_pose(estimator.pose_message(correspondences.header, correspondences, estimate, problem))
+        full.add_pose(full_pose)
     loop_errors, full_errors = loop.estimate_error_summary(), full.estimate_error_summary()
     for summary in (loop_errors, full_errors):
         summary.pop("worst", None)
@@ -143,8 +141,15 @@ def _replayed(replay: tuple[TrackingMatcher, PoseEstimator], image: npt.NDArray[
     (None: no pose)."""
     tracker, estimator = replay
     result = tracker.match(image, camera, stamp * 1e-9)  # its stamp, as the node passes it
-    correspondences = correspondences_message(result, model, message, m.Header, stamp)
+    pose = _pose(estimator, result, model, message, stamp)
     tracker.between_frames()  # as the node does once the frame is published
+    return pose
+
+
+def _pose(estimator: PoseEstimator, result: Any, model: Any, message: m.Image,
+          stamp: int) -> m.RelativePoseEstimate | None:
+    """One frame's matches estimated as the estimator node does (None: no pose)."""
+    correspondences = correspondences_message(result, model, message, m.Header, stamp)
     estimate, problem = estimator.estimate(correspondences)
     if estimate is None:
         return None
