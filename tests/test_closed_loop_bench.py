@@ -91,9 +91,9 @@ def test_toml_document_round_trips_nested_tables_arrays_and_strings() -> None:
 
 
 def test_the_matcher_split_is_the_counters_difference_over_the_window() -> None:
-    before = {"mode:tracked": 10, "mode:full": 2, "frames": 12}
-    after = {"mode:tracked": 40, "mode:full": 3, "mode:topped_up": 4, "frames": 47}
-    assert matcher_split(before, after) == {"tracked": 30, "topped_up": 4, "full": 1}
+    before = {"mode:tracked": 10, "mode:full": 2, "frames": 12, "reanchored": 1}
+    after = {"mode:tracked": 40, "mode:full": 3, "mode:topped_up": 4, "frames": 47, "reanchored": 3}
+    assert matcher_split(before, after) == {"tracked": 30, "topped_up": 4, "full": 1, "reanchored": 2}
 
 
 def test_the_matcher_time_split_is_mean_ms_a_frame_over_the_window() -> None:
@@ -101,10 +101,12 @@ def test_the_matcher_time_split_is_mean_ms_a_frame_over_the_window() -> None:
     after = {"frames": 150, "time_us:queued": 30_000, "time_us:decode": 11_000, "time_us:match": 600_000,
              "time_us:publish": 2_500}
     after["time_us:match.track"] = 150_000
+    after["time_us:background.reanchor"] = 100_000  # 2 ms a frame of the re-anchoring thread's CPU
+    before["matches"], after["matches"] = 1000, 1000 + 50 * 250
     assert matcher_time_split(before, after) == {"queued": 0.5, "decode": 0.2, "match": 4.0, "publish": 0.05,
-                                                 "match.track": 3.0}
+                                                 "background.reanchor": 2.0, "match.track": 3.0, "matches": 250.0}
     assert matcher_time_split(after, after) == dict.fromkeys(("queued", "decode", "match", "publish",
-                                                              "match.track"))
+                                                              "background.reanchor", "match.track", "matches"))
 
 
 @pytest.mark.e2e

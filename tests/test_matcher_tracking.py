@@ -8,6 +8,8 @@ in a view is the projection at the view's known pose (synthetic.project).
 from __future__ import annotations
 
 import dataclasses
+import time
+from concurrent.futures import Future
 
 import msgspec
 import numpy as np
@@ -409,15 +411,21 @@ def test_reanchoring_drops_drifted_tracks_and_puts_their_points_back_where_they_
 def test_background_reanchoring_is_merged_when_it_is_done(model, trajectory) -> None:  # noqa: ANN001
     poses, images = trajectory
     tracker = TrackingMatcher(FeatureMatcher.for_model(model), TrackingSettings(reanchor_frames=3))
+    process_cpu = time.process_time()
     try:
         results = [tracker.match(image, CAMERA) for image in images[:6]]
         job = tracker._job  # noqa: SLF001 - wait for the one running, as a slower camera would
-        if job is not None and not isinstance(job.outcome, MatchResult):
+        if job is not None and isinstance(job.outcome, Future):
             job.outcome.result(timeout=60)
         results.append(tracker.match(images[6], CAMERA))
     finally:
         tracker.close()
+    process_cpu = time.process_time() - process_cpu
     assert sum(r.reanchored for r in results) >= 1
+    # The re-anchorings' CPU, on their thread's clock: some, and no more than the whole process spent.
+    spent = tracker.background_seconds()
+    assert 0.0 < spent["reanchor"] <= process_cpu
+    assert tracker.background_seconds() == {}  # counted once
     assert all(r.mode is not MatchMode.FULL for r in results[1:])
     for result, pose in zip(results, poses):
         assert np.mean(errors_px(model, result, pose) < 3.0) >= 0.95
@@ -568,7 +576,7 @@ def test_a_reanchoring_whose_points_are_all_lost_on_the_way_leaves_the_tracks_as
     before = len(tracker._tracks)  # noqa: SLF001
     full = FeatureMatcher.for_model(model).match(images[1], CAMERA)
     blank = np.zeros(images[1].shape[:2], np.uint8)
-    tracker._job = _ReanchorJob(blank, full, 2)  # noqa: SLF001 - a finished re-anchoring, as from the thread
+    tracker._job = _ReanchorJob(blank, (full, 0.05), 2)  # noqa: SLF001 - a finished re-anchoring, as from the thread
     result = tracker.match(images[2], CAMERA)
     assert not result.reanchored and result.mode is not MatchMode.FULL and len(result) >= 0.8 * before
     assert np.mean(errors_px(model, result, poses[2]) < 3.0) >= 0.95
@@ -603,7 +611,7 @@ def test_points_a_reanchoring_misses_stay_tracked_for_max_missed_reanchors(model
         full = FeatureMatcher.for_model(model).match(images[k - 1], CAMERA)
         found = ~np.isin(point_of[full.reference_indices], list(missed_points))
         # A re-anchoring of the previous frame, finished: merged into this frame's tracking.
-        tracker._job = _ReanchorJob(tracker._previous, _only(full, found), k)  # noqa: SLF001 - as from the thread
+        tracker._job = _ReanchorJob(tracker._previous, (_only(full, found), 0.05), k)  # noqa: SLF001 - as from the thread
         result = tracker.match(images[k], CAMERA)
         assert result.reanchored and result.mode is not MatchMode.FULL
         assert len(np.unique(point_of[result.reference_indices])) == len(result)  # one track per point

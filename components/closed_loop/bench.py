@@ -296,9 +296,12 @@ def _measure(options: BenchOptions, supervisor, trace: PipelineTrace, probe: _Pr
 
 
 def matcher_split(before: dict[str, int], after: dict[str, int]) -> dict[str, int]:
-    """The matcher's frames in the window by how they were matched (its status counters mode:*)."""
-    return {mode: after.get(f"mode:{mode}", 0) - before.get(f"mode:{mode}", 0)
-            for mode in ("tracked", "topped_up", "full")}
+    """The matcher's frames in the window by how they were matched (its status counters mode:*), and the
+    re-anchorings merged meanwhile (full matching in the background, `reanchored`)."""
+    split = {mode: after.get(f"mode:{mode}", 0) - before.get(f"mode:{mode}", 0)
+             for mode in ("tracked", "topped_up", "full")}
+    split["reanchored"] = after.get("reanchored", 0) - before.get("reanchored", 0)
+    return split
 
 
 MATCHER_STEPS = ("queued", "decode", "match", "publish")
@@ -307,14 +310,18 @@ MATCHER_STEPS = ("queued", "decode", "match", "publish")
 def matcher_time_split(before: dict[str, int], after: dict[str, int]) -> dict[str, float | None]:
     """Where the matcher's time went, mean ms a frame over the window (its status counters time_us:*):
     waiting for its thread after Zenoh handed the image over, decoding it, matching, publishing, and after
-    the frame was out the tracker's checks and merge (between.*, not in the frame's latency)."""
+    the frame was out the tracker's checks and merge (between.*, not in the frame's latency), and the CPU of
+    the re-anchorings' full matching in their thread (background.*); `matches`: the mean matches a frame."""
     frames = after.get("frames", 0) - before.get("frames", 0)
     # The matching's own steps (its timings: track, describe, top_up, verify; full matching's detect, ...).
     substeps = sorted(key.removeprefix("time_us:") for key in after
-                      if key.startswith(("time_us:match.", "time_us:between.")))
-    return {step: (None if frames <= 0 else
-                   round((after.get(f"time_us:{step}", 0) - before.get(f"time_us:{step}", 0)) / frames / 1000, 2))
-            for step in (*MATCHER_STEPS, *substeps)}
+                      if key.startswith(("time_us:match.", "time_us:between.", "time_us:background.")))
+    split: dict[str, float | None] = {
+        step: (None if frames <= 0 else
+               round((after.get(f"time_us:{step}", 0) - before.get(f"time_us:{step}", 0)) / frames / 1000, 2))
+        for step in (*MATCHER_STEPS, *substeps)}
+    split["matches"] = None if frames <= 0 else round((after.get("matches", 0) - before.get("matches", 0)) / frames, 1)
+    return split
 
 
 def run_bench(options: BenchOptions, argv: list[str]) -> int:
@@ -429,7 +436,7 @@ def format_markdown(result: dict[str, object]) -> str:
             f"{frames['pose']} reached the estimator and {frames['can_send']} the bus "  # type: ignore[index]
             f"({result.get('dropped_before_estimator')} dropped before the estimator). Matcher frames: "
             f"{split.get('tracked', 0)} tracked, {split.get('topped_up', 0)} topped up, "
-            f"{split.get('full', 0)} matched in full.")
+            f"{split.get('full', 0)} matched in full; {split.get('reanchored', 0)} re-anchorings merged.")
     steps = result.get("matcher_time_ms_per_frame") or {}
     if all(steps.get(step) is not None for step in MATCHER_STEPS):
         text += (" In the matcher, mean ms a frame: " +
@@ -439,7 +446,12 @@ def format_markdown(result: dict[str, object]) -> str:
         between = {step.removeprefix("between."): value for step, value in steps.items()
                    if step.startswith("between.") and value is not None}
         text += ("; after the frame was published, " + ", ".join(f"{step} {value:.2f}" for step, value in
-                                                                 between.items()) + "." if between else ".")
+                                                                 between.items()) if between else "")
+        background = {step.removeprefix("background."): value for step, value in steps.items()
+                      if step.startswith("background.") and value is not None}
+        text += ("; in the re-anchoring thread (its CPU), " + ", ".join(
+            f"{step} {value:.2f}" for step, value in background.items()) if background else "")
+        text += f"; {steps['matches']:g} matches a frame." if steps.get("matches") is not None else "."
     if errors.get("samples"):
         text += (f" Estimate error against ground truth: position p50 {errors['position_mm_p50']:.2f} mm, "
                  f"p99 {errors['position_mm_p99']:.2f} mm; heading p50 {errors['heading_deg_p50']:.3f}°, "

@@ -132,6 +132,8 @@ def _serve(matcher: TrackingMatcher, model: ReferenceModel, config: MatcherConfi
             # The checks and merge the frame did not wait for, while no frame is waiting (tracking.py).
             for step, seconds in matcher.between_frames().items():
                 node.count(f"time_us:between.{step}", int(seconds * 1e6))
+            for step, seconds in matcher.background_seconds().items():
+                node.count(f"time_us:background.{step}", int(seconds * 1e6))
             node.count("frames")
             node.count(f"mode:{result.mode.value}")
             if result.reanchored:

@@ -424,6 +424,7 @@ class TrackingMatcher:
         self._anchors_made = 0
         self._frames = 0
         self._reanchor_due = False  # a top-up asked for a re-anchoring (top_up_in_background)
+        self._background_s: dict[str, float] = {}  # CPU s of the re-anchorings finished since last asked
         self._frame_rate = FrameRate()
         self.periods = _Periods.of(settings, None)  # the frame counts at the camera's rate, this frame
 
@@ -515,6 +516,12 @@ class TrackingMatcher:
             self._tracks = self._refined(self._tracks, self._previous)
         self._forget_anchors()
         return {"check": checked - start, "merge": merged - checked, "refine": time.perf_counter() - merged}
+
+    def background_seconds(self) -> dict[str, float]:
+        """CPU seconds spent off the frames' path since the last call: the re-anchorings' full matching
+        ("reanchor", on its thread's own clock), counted when it is done."""
+        spent, self._background_s = self._background_s, {}
+        return spent
 
     def _anchor_in(self, gray: npt.NDArray[np.uint8], frame: int | None = None) -> int:
         """The anchor id of a frame's image (a new one unless it is already an anchor); `frame`: its number
@@ -667,10 +674,10 @@ class TrackingMatcher:
             if self._executor is None:
                 self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="matcher-reanchor",
                                                     initializer=_yield_to_the_frames)
-            outcome: Future[MatchResult] | MatchResult = self._executor.submit(
-                self._reanchor_matcher.match, frame, camera)
+            outcome: Future[tuple[MatchResult, float]] | tuple[MatchResult, float] = self._executor.submit(
+                _on_thread_clock, self._reanchor_matcher.match, frame, camera)
         else:
-            outcome = self._reanchor_matcher.match(frame, camera)
+            outcome = _on_thread_clock(self._reanchor_matcher.match, frame, camera)
         self._job = _ReanchorJob(gray, outcome, self._frames)
         self._since_full = 0
 
@@ -683,13 +690,14 @@ class TrackingMatcher:
             if not job.outcome.done():
                 return False
             try:
-                full = job.outcome.result()
+                full, cpu_s = job.outcome.result()
             except Exception:  # noqa: BLE001 - a failed re-anchoring leaves the tracks as they are
                 self._job = None
                 return False
         else:
-            full = job.outcome
+            full, cpu_s = job.outcome
         self._job = None
+        self._background_s["reanchor"] = self._background_s.get("reanchor", 0.0) + cpu_s
         if full.lost:
             return False
         # Every track is replaced by full matching's own matches in frame k, followed to the previous
@@ -959,6 +967,14 @@ _MIN_AGREEING_TRACKS = 10
 _MOTION_MARGIN_PX = 32  # the largest motion between two frames the crop for optical flow allows
 
 
+def _on_thread_clock(function: Any, *arguments: Any) -> tuple[Any, float]:
+    """The function's result and the CPU seconds its thread spent on it (its own clock: not another thread's,
+    nor the time it waited for a core)."""
+    start = time.thread_time()
+    result = function(*arguments)
+    return result, time.thread_time() - start
+
+
 def _yield_to_the_frames() -> None:
     """Lower the re-anchoring thread's scheduling priority (Linux: a thread has its own nice value):
     its full matching is due within a re-anchoring period, a frame's tracking within the frame, and on
@@ -1007,7 +1023,7 @@ class _PendingChecks:
 @dataclass(frozen=True)
 class _ReanchorJob:
     gray: npt.NDArray[np.uint8]  # frame k, preprocessed
-    outcome: Future[MatchResult] | MatchResult  # full matching of frame k
+    outcome: Future[tuple[MatchResult, float]] | tuple[MatchResult, float]  # full matching of frame k, its CPU s
     frame: int  # k
 
 
