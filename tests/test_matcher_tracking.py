@@ -115,14 +115,13 @@ def test_drift_does_not_accumulate_over_many_frames(model) -> None:  # noqa: ANN
     assert len(survivors) >= 5 and np.median(end_error) < 1.5
 
 
-@pytest.mark.parametrize(("between", "spread"), [(True, 1), (False, 1), (True, 2), (False, 3)])
-def test_a_track_pushed_off_its_point_is_dropped_not_followed(model, trajectory, between, spread) -> None:  # noqa: ANN001
+@pytest.mark.parametrize("between", [True, False])
+def test_a_track_pushed_off_its_point_is_dropped_not_followed(model, trajectory, between) -> None:  # noqa: ANN001
     """Optical flow follows whatever patch it is given; the check against the model point catches it
-    (between frames, its verdict applied from the frame after; or in the frame itself), and so does a check
-    spread over several frames, once each of them has taken its share."""
+    (between frames, its verdict applied from the frame after; or in the frame itself)."""
     poses, images = trajectory
-    tracker = TrackingMatcher(FeatureMatcher.for_model(model), msgspec.structs.replace(
-        TrackingSettings(), checks_between_frames=between, check_spread_frames=spread))
+    tracker = TrackingMatcher(FeatureMatcher.for_model(model),
+                              msgspec.structs.replace(TrackingSettings(), checks_between_frames=between))
     tracker.match(images[0], CAMERA)
     tracks = tracker._tracks  # noqa: SLF001 - the state to corrupt
     assert tracks is not None
@@ -131,7 +130,7 @@ def test_a_track_pushed_off_its_point_is_dropped_not_followed(model, trajectory,
     tracker._tracks = tracks.moved_to(tracks.pixels + np.where(shifted[:, None], [4.0, 3.0], 0.0))  # noqa: SLF001
     # The descriptor check runs every describe_every-th tracked frame: by then (or the frame after, when
     # it runs between frames) they are gone.
-    every = tracker.settings.describe_every + spread - 1 + int(between)
+    every = tracker.settings.describe_every + int(between)
     for k in range(1, every + 1):
         result = tracker.match(images[k], CAMERA)
         assert result.mode is not MatchMode.FULL
@@ -305,8 +304,7 @@ def test_reanchoring_merges_full_matching_every_n_frames_without_a_full_frame(mo
 @pytest.mark.parametrize(("frame_rate_hz", "reanchored", "checked"), [
     (None, [5, 10, 15], [3, 6, 9, 12, 15]),  # no stamps: the counts as set
     (30.0, [5, 10, 15], [3, 6, 9, 12, 15]),  # the rate they are set at
-    # Twice the rate: twice the frames, as long in time, and each check over two frames (check_spread_frames).
-    (60.0, [10], [6, 7, 12, 13]),
+    (60.0, [10], [6, 12]),  # twice the rate: twice the frames, as long in time
 ])
 def test_frame_counts_are_camera_time_at_the_rate_the_stamps_say(model, trajectory, frame_rate_hz,  # noqa: ANN001
                                                                  reanchored, checked) -> None:
@@ -329,45 +327,6 @@ def test_frame_counts_are_camera_time_at_the_rate_the_stamps_say(model, trajecto
     assert [k for k, r in enumerate(results) if r.mode is MatchMode.FULL] == [0]
     assert [k for k, r in enumerate(results) if r.reanchored] == reanchored
     assert frames_checked == checked
-
-
-def test_a_check_spread_over_frames_takes_each_track_once_in_one_of_its_shares(model, trajectory) -> None:  # noqa: ANN001
-    """At 60 frames/s a check's alignment and backward pass are split over two consecutive frames: each takes
-    the tracks of its share (model index modulo 2), each track is taken once a period, no frame between two
-    checks takes any."""
-    _, images = trajectory
-    tracker = TrackingMatcher(FeatureMatcher.for_model(model), TrackingSettings(reanchor_frames=0))
-    aligner = tracker.matcher.aligner
-    assert aligner is not None
-    real_align, real_returns = aligner.align, tracker._returns  # noqa: SLF001
-    aligned: dict[int, set[int]] = {}
-    returned: dict[int, int] = {}
-
-    def align_spy(gray, reference_indices, pixels, only=None):  # noqa: ANN001, ANN202
-        if only is not None:  # full matching (frame 0) aligns all its matches
-            aligned[frame] = set(np.asarray(reference_indices)[only].tolist())
-        return real_align(gray, reference_indices, pixels, only=only)
-
-    def returns_spy(pixels, started_at, gray, previous):  # noqa: ANN001, ANN202
-        returned[frame] = len(pixels)
-        return real_returns(pixels, started_at, gray, previous)
-
-    aligner.align = align_spy  # type: ignore[method-assign]
-    tracker._returns = returns_spy  # type: ignore[method-assign]  # noqa: SLF001
-    before: dict[int, set[int]] = {}
-    for frame, image in enumerate(images[:15]):
-        tracker.match(image, CAMERA, 100.0 + frame / 60.0)
-        assert tracker._tracks is not None  # noqa: SLF001
-        before[frame] = set(tracker._tracks.reference_indices.tolist())  # noqa: SLF001 - what the check is given
-        tracker.between_frames()
-    assert tracker.periods.describe_every == 6 and tracker.periods.check_spread_frames == 2
-    assert sorted(aligned) == sorted(returned) == [6, 7, 12, 13]
-    for first in (6, 12):
-        share_0, share_1 = aligned[first], aligned[first + 1]
-        assert share_0 == {i for i in before[first] if i % 2 == 0}
-        assert share_1 == {i for i in before[first + 1] if i % 2 == 1}
-        assert 0.3 * len(before[first]) <= len(share_0) <= 0.7 * len(before[first])
-        assert returned[first] == len(share_0) and returned[first + 1] == len(share_1)
 
 
 def test_frames_at_keeps_a_period_as_long_in_time() -> None:

@@ -62,12 +62,6 @@ next `match` calls it if nobody did).  Frame k is published without waiting for
 them; their verdict applies from frame k+1, which is where a check in a thread
 applied it before (that thread's Python steps then held the GIL while frame k
 was encoded and published).  Off, they run in frame k before its verification.
-A check of ~300 tracks costs 12–15 ms here, alignment most of it: between two frames
-at 30 frames/s (33 ms) it fits beside the frame, at 60 (16.7 ms) it did not, and the
-frame after it waited (`objservo bench pipeline --frame-rate 60`: 18–32 of 1200
-dropped in slow spells).  So a check takes its tracks over `check_spread_frames`
-frames (camera time, as below: 1 at 30 frames/s, 2 at 60), a share each by model
-index; each track is still checked once a period.
 
 At most `max_tracks` points are followed: when full matching, re-anchoring or
 a top-up finds more, a subset spread over the object is kept (spread_subset:
@@ -166,13 +160,8 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     refine_max_age: ... and a track anchored more than this many frames ago is not followed from there (the
         view has changed too much for one translation step to compare the two patches fairly).
     frame_counts_at_hz: the frame counts above (forward_backward_every, describe_every, refine_every,
-        reanchor_frames, refine_max_age) and check_spread_frames are at this camera rate; at another (measured
-        from the frames' stamps) they are scaled to it, as long in time (frames_at); 0: counted as given at any
-        rate.
-    check_spread_frames: a check (the backward pass of step 1, step 2) takes its tracks over this many
-        consecutive tracked frames, a share each by model index (_Share), instead of all in one frame's
-        between-frames slot: each track is still checked once a period, and no slot holds more checking than
-        at frame_counts_at_hz (at most the check's period; 1: all in one frame).
+        reanchor_frames, refine_max_age) are at this camera rate; at another (measured from the frames'
+        stamps) they are scaled to it, as long in time (frames_at); 0: counted as given at any rate.
     `objservo bench matcher --scene sim --only-tracking` (120 frames of each shipped scenario): the tracks'
     pixel error p99 0.17–1.37 px without either and re-anchoring every 15 frames (912218d), 0.22–0.80 px
     with both, every track aligned at each check and re-anchoring every 90 (020b499; full matching
@@ -217,9 +206,6 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     refine_max_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
     refine_max_age: Annotated[int, msgspec.Meta(ge=1, le=100000)] = 30
     frame_counts_at_hz: Annotated[float, msgspec.Meta(ge=0.0, le=10000.0)] = 30.0
-    # 1 at 30 frames/s: a whole check (≈ 12-15 ms for ~300 tracks) fits between two frames 33 ms apart; at
-    # 60 frames/s it is 2 (frames_at), and a check of half the tracks fits in 16.7 ms beside its frame.
-    check_spread_frames: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 1
 
 
 def frames_at(frames: int, frame_rate_hz: float | None, counted_at_hz: float) -> int:
@@ -260,34 +246,12 @@ class _Periods:
     refine_every: int
     reanchor_frames: int
     refine_max_age: int
-    check_spread_frames: int
 
     @classmethod
     def of(cls, settings: TrackingSettings, frame_rate_hz: float | None) -> _Periods:
         return cls(**{name: frames_at(getattr(settings, name), frame_rate_hz, settings.frame_counts_at_hz)
                       for name in ("forward_backward_every", "describe_every", "refine_every", "reanchor_frames",
-                                   "refine_max_age", "check_spread_frames")})
-
-    def share(self, tracked_frames: int, period: int) -> _Share | None:
-        """The share of the tracks a check of this period takes on tracked frame `tracked_frames` (None: none):
-        a check starts on every period-th tracked frame and takes its tracks over check_spread_frames."""
-        count = max(1, min(self.check_spread_frames, period))
-        phase = tracked_frames % period
-        return _Share(phase, count) if phase < count else None
-
-
-@dataclass(frozen=True)
-class _Share:
-    """One of `count` shares of the tracks: those whose model index is `index` modulo `count` (a track keeps
-    its model index, so each is in one share for as long as it lives)."""
-
-    index: int
-    count: int
-
-    def rows(self, tracks: Tracks) -> npt.NDArray[np.bool_]:
-        if self.count == 1:
-            return np.ones(len(tracks), bool)
-        return tracks.reference_indices % self.count == self.index
+                                   "refine_max_age")})
 
 
 @dataclass(frozen=True)
@@ -555,18 +519,15 @@ class TrackingMatcher:
         return tracks.moved_to(pixels)
 
     def _pending_checked(self, pending: _PendingChecks) -> Tracks:
-        """A tracked frame's tracks after the checks it left for between frames (their shares of the tracks)."""
+        """A tracked frame's tracks after the checks it left for between frames."""
         tracks = pending.tracks
-        if pending.round_trip is not None and len(tracks):
-            # A top-up's new tracks (no start: found in the frame, not followed into it) stay.
-            back = np.flatnonzero(pending.round_trip.rows(tracks) & ~np.isnan(pending.started_at[:, 0]))
-            if len(back):
-                keep = np.ones(len(tracks), bool)
-                keep[back] = self._returns(tracks.pixels[back], pending.started_at[back], pending.gray,
-                                           pending.previous)
-                tracks = tracks.subset(keep)
-        if pending.describe is not None:
-            tracks = self._checked(tracks, pending.gray, pending.describe)
+        if pending.round_trip and len(tracks):
+            back, ok = self._flow(tracks.pixels, pending.gray, pending.previous)
+            returned = np.linalg.norm(back - pending.started_at, axis=1)
+            fresh = np.isnan(pending.started_at[:, 0])  # a top-up's: found in the frame, not followed into it
+            tracks = tracks.subset(fresh | (ok & (returned <= self.settings.forward_backward_px)))
+        if pending.describe:
+            tracks = self._checked(tracks, pending.gray)
         return tracks
 
     def close(self) -> None:
@@ -596,15 +557,13 @@ class TrackingMatcher:
         assert self._tracks is not None and self._previous is not None
         settings = self.settings
         self._tracked_frames += 1
-        round_trip = self.periods.share(self._tracked_frames, self.periods.forward_backward_every)
-        describe_now = self.periods.share(self._tracked_frames, self.periods.describe_every)
+        round_trip = self._tracked_frames % self.periods.forward_backward_every == 0
+        describe_now = self._tracked_frames % self.periods.describe_every == 0
         later = settings.checks_between_frames
-        tracks, started_at = self._follow(self._tracks, self._previous, gray,
-                                          round_trip=round_trip.rows(self._tracks)
-                                          if round_trip is not None and not later else False)
+        tracks, started_at = self._follow(self._tracks, self._previous, gray, round_trip=round_trip and not later)
         followed = time.perf_counter()
-        if describe_now is not None and not later:
-            tracks = self._checked(tracks, gray, describe_now)
+        if describe_now and not later:
+            tracks = self._checked(tracks, gray)
         described = time.perf_counter()
         if len(tracks) < settings.min_tracks:
             return None  # too few followed: full matching reacquires (a top-up only fills gaps)
@@ -631,7 +590,7 @@ class TrackingMatcher:
         kept = tracks.subset(keep)
         self._tracks = kept
         self._since_full += 1
-        if later and (round_trip is not None or describe_now is not None):
+        if later and (round_trip or describe_now):
             # Where each kept track started, for the backward pass: a top-up's new tracks have no start
             # (they were found in this frame, not followed into it) and stay at their pixel.
             origin = np.full((len(tracks), 2), np.nan)
@@ -774,23 +733,16 @@ class TrackingMatcher:
         return result.inliers, result.verified
 
     def _follow(self, tracks: Tracks, previous: npt.NDArray[np.uint8], gray: npt.NDArray[np.uint8], *,
-                round_trip: bool | npt.NDArray[np.bool_] = True) -> tuple[Tracks, FloatArray]:
-        """Lucas–Kanade, forward and (round_trip: all, or the tracks of a mask) back; tracks that fail either way,
-        or leave the image, are dropped. Returns the survivors and where each started (its pixel in `previous`)."""
+                round_trip: bool = True) -> tuple[Tracks, FloatArray]:
+        """Lucas–Kanade, forward and (round_trip) back; tracks that fail either way, or leave the image, are
+        dropped. Returns the survivors and where each started (its pixel in `previous`)."""
         if len(tracks) == 0:
             return tracks, tracks.pixels
         forward, keep = self._flow(tracks.pixels, previous, gray)
-        back = np.flatnonzero(np.broadcast_to(round_trip, keep.shape) & keep)
-        if len(back):
-            keep[back] = self._returns(forward[back], tracks.pixels[back], gray, previous)
+        if round_trip:
+            backward, back_ok = self._flow(forward, gray, previous)
+            keep &= back_ok & (np.linalg.norm(backward - tracks.pixels, axis=1) <= self.settings.forward_backward_px)
         return tracks.subset(keep).moved_to(forward[keep]), tracks.pixels[keep]
-
-    def _returns(self, pixels: FloatArray, started_at: FloatArray, gray: npt.NDArray[np.uint8],
-                 previous: npt.NDArray[np.uint8]) -> npt.NDArray[np.bool_]:
-        """The forward–backward check: which of the tracks at `pixels` in `gray`, followed back to `previous`,
-        come back within forward_backward_px of where they started."""
-        backward, ok = self._flow(pixels, gray, previous)
-        return ok & (np.linalg.norm(backward - started_at, axis=1) <= self.settings.forward_backward_px)
 
     def _flow(self, pixels: FloatArray, before: npt.NDArray[np.uint8], after: npt.NDArray[np.uint8], *,
               initial: FloatArray | None = None, levels: int | None = None
@@ -820,36 +772,30 @@ class TrackingMatcher:
             (moved[:, 1] >= y0 + 1) & (moved[:, 1] <= y1 - 2)
         return moved, ok
 
-    def _checked(self, tracks: Tracks, gray: npt.NDArray[np.uint8], share: _Share | None = None) -> Tracks:
-        """Each track (of `share`, default all) against its model point: those whose turn it is (align_every)
-        aligned onto their taught patches (subpixel.py), the others and those that will not align described at
-        their pixel (the descriptor check); the tracks of other shares as they are. Lucas–Kanade follows a
-        pixel, not the point, so a track would keep the offset it was found with and gather more; alignment
-        puts it back on its point, and a track that fits its taught patch within max_shift_px is its point:
-        describing it too would only cost the ORB pyramid."""
-        if share is None or share.index == 0:
-            self._checks += 1  # one turn a check, over all its shares
-        checked = np.ones(len(tracks), bool) if share is None else share.rows(tracks)
-        settled = ~checked
+    def _checked(self, tracks: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
+        """Each track against its model point: those whose turn it is (align_every) aligned onto their taught
+        patches (subpixel.py), the others and those that will not align described at their pixel (the
+        descriptor check). Lucas–Kanade follows a pixel, not the point, so a track would keep the offset it
+        was found with and gather more; alignment puts it back on its point, and a track that fits its taught
+        patch within max_shift_px is its point: describing it too would only cost the ORB pyramid."""
+        self._checks += 1
         aligner = self.matcher.aligner
-        if aligner is not None and len(tracks) and self.settings.align_every:
-            # Whose turn it is within the share, so that every share's alignments are spread over the turns too.
-            turn = tracks.reference_indices // (1 if share is None else share.count) + self._checks
-            due = checked & (turn % self.settings.align_every == 0)
-            alignment = aligner.align(gray, tracks.reference_indices, tracks.pixels, only=due)
-            # An aligned track is on its point: this frame is its anchor now. One that will not align keeps its
-            # pixel and its anchor if the descriptor check keeps it, not dropped as an unaligned detection is:
-            # alignment fails most at the most oblique views, on the far points that alone fix the heading
-            # there (dropped, start_right's heading p99 in the loop was 0.160 deg against full matching's
-            # 0.128, kept 0.116: objservo same-frames --replay, 3 x 5 recordings at add66dc).
-            tracks = tracks.moved_to(alignment.pixels).anchored(self._anchor_in(gray), alignment.aligned)
-            settled |= alignment.aligned
-        kept, rest = np.flatnonzero(settled), np.flatnonzero(~settled)
+        if aligner is None or len(tracks) == 0 or self.settings.align_every == 0:
+            return self._check_descriptors(tracks, gray)
+        due = (tracks.reference_indices + self._checks) % self.settings.align_every == 0
+        alignment = aligner.align(gray, tracks.reference_indices, tracks.pixels, only=due)
+        # An aligned track is on its point: this frame is its anchor now. One that will not align keeps its
+        # pixel and its anchor if the descriptor check keeps it, not dropped as an unaligned detection is:
+        # alignment fails most at the most oblique views, on the far points that alone fix the heading there
+        # (dropped, start_right's heading p99 in the loop was 0.160 deg against full matching's 0.128, kept
+        # 0.116: objservo same-frames --replay, 3 x 5 recordings at add66dc).
+        tracks = tracks.moved_to(alignment.pixels).anchored(self._anchor_in(gray), alignment.aligned)
+        aligned, rest = np.flatnonzero(alignment.aligned), np.flatnonzero(~alignment.aligned)
         described = self._check_descriptors(tracks.subset(rest), gray)  # in rest's order
         kept_rest = rest[np.isin(tracks.reference_indices[rest], described.reference_indices)]
         # Back in the tracks' own order: a check drops tracks, it does not sort them.
-        order = np.argsort(np.concatenate((kept, kept_rest)), kind="stable")
-        return Tracks.concatenate(tracks.subset(kept), described).subset(order)
+        order = np.argsort(np.concatenate((aligned, kept_rest)), kind="stable")
+        return Tracks.concatenate(tracks.subset(aligned), described).subset(order)
 
     def _with_aligned(self, tracks: Tracks, extra: Tracks, gray: npt.NDArray[np.uint8]) -> Tracks:
         """The tracks and beside them the new ones aligned onto their taught patches, those that would not align
@@ -1010,14 +956,14 @@ def apply_gain_stretch(gray: npt.NDArray[np.uint8], cumulative_histogram: npt.ND
 @dataclass(frozen=True)
 class _PendingChecks:
     """A tracked frame's checks left for between frames: its kept tracks, the frames they were followed
-    between, where each started (NaN: a top-up's, found in the frame), and which checks are due, on which share."""
+    between, where each started (NaN: a top-up's, found in the frame), and which checks are due."""
 
     tracks: Tracks
     previous: npt.NDArray[np.uint8]
     gray: npt.NDArray[np.uint8]
     started_at: FloatArray
-    round_trip: _Share | None  # the tracks the backward pass takes (None: not due)
-    describe: _Share | None  # ... and the descriptor check with the alignment
+    round_trip: bool
+    describe: bool
 
 
 @dataclass(frozen=True)
