@@ -141,8 +141,9 @@ def test_bench_pipeline_runs_the_system_and_reports_every_stage(tmp_path: Path) 
     cpu = report["cpu_percent_of_one_core"]
     assert set(cpu) == {"sim", "camera", "matcher", "estimator", "controller", "motor_driver"}
     split = report["matcher_frames"]
-    assert set(split) == {"tracked", "topped_up", "full"} and all(v >= 0 for v in split.values())
-    assert sum(split.values()) >= 1 and report["tracking"] is True
+    assert set(split) == {"tracked", "topped_up", "full", "reanchored"} and all(v >= 0 for v in split.values())
+    assert split["tracked"] + split["topped_up"] + split["full"] >= 1 and report["tracking"] is True
+    assert report["matcher_time_ms_per_frame"]["matches"] > 0
     assert report["dropped_before_estimator"] == report["frames_dropped"]["pose"]
     errors = report["estimate_error"]
     assert errors["samples"] == 0 or 0.0 <= errors["position_mm_p50"] <= errors["position_mm_p99"]
