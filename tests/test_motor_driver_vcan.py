@@ -12,6 +12,7 @@ slower: each test is small and its waits are generous.
 from __future__ import annotations
 
 import collections
+import functools
 import json
 import math
 import os
@@ -99,6 +100,10 @@ class Capture:
                 probe.send(can.Message(arbitration_id=PROBE_ID, is_extended_id=False, data=b"probe"))
                 time.sleep(0.1)
 
+    def read(self) -> list[Captured]:
+        """The standard-id frames captured so far (the probes excluded)."""
+        return [f for f in self._read() if f.arbitration_id != PROBE_ID]
+
     def _read(self) -> list[Captured]:
         if not self._file.closed:
             self._file.flush()
@@ -119,13 +124,17 @@ class Capture:
             self._process.kill()
             self._process.wait()
         self._file.close()
-        return [f for f in self._read() if f.arbitration_id != PROBE_ID]
+        return self.read()
+
+
+@functools.cache
+def _dbc() -> cantools.database.Database:
+    return cantools.database.load_file(str(DBC))
 
 
 def set_input_vel(frames: list[Captured], node_id: int) -> list[tuple[float, float]]:
     """(stamp, Input_Vel) of the node's Set_Input_Vel frames, decoded by cantools from the DBC."""
-    database = cantools.database.load_file(str(DBC))
-    message = database.get_message_by_frame_id(SET_INPUT_VEL)
+    message = _dbc().get_message_by_frame_id(SET_INPUT_VEL)
     return [(f.stamp, message.decode(f.data)["Input_Vel"]) for f in frames
             if f.node_id == node_id and f.cmd_id == SET_INPUT_VEL]
 
@@ -214,28 +223,43 @@ def start(workdir: Path, **sections: dict) -> tuple[DriverUnderTest, EmulatedRob
     return driver, robot
 
 
+def steady_set_input_vel(capture: Capture, since: float, expected: tuple[float, float], frames: int = 10,
+                         timeout_s: float = WAIT_S) -> dict[int, list[float]]:
+    """Wait until each node's Set_Input_Vel frames on the bus since `since` end in `frames` in a row at its
+    expected value (after the ramp); returns them per node. Waits for the bus, not a clock: inside UML the
+    whole machine stalls now and then, and a stall of the command stream rightly makes the driver send zero
+    (its watchdog) before the commands resume."""
+    held: dict[int, list[float]] = {}
+
+    def holds() -> bool:
+        time.sleep(0.2)  # reading and decoding the capture costs the slow machine the driver runs on
+        captured = [f for f in capture.read() if f.stamp >= since]
+        for node in (0, 1):
+            last = [value for _, value in set_input_vel(captured, node)][-frames:]
+            if len(last) < frames or last != pytest.approx([expected[node]] * frames, rel=1e-6):
+                return False
+            held[node] = last
+        return True
+
+    wait_until(holds, timeout_s, f"{frames} Set_Input_Vel frames in a row at {expected} on both nodes")
+    return held
+
+
 def test_commanded_twist_gives_the_right_set_input_vel_on_both_node_ids(workdir: Path) -> None:
     driver, robot = start(workdir)
     try:
         driver.wait_health(ComponentHealth.OK, "ready")
         capture = Capture(workdir)
-        windows = []
         for command in ((0.3, 0.5), (-0.2, -0.8), (0.0, 1.0)):
+            since = time.time()  # candump's stamps are the same wall clock
             driver.commands.command = command
-            time.sleep(1.5)  # ramps take at most 0.3 s with the default limits
-            windows.append((command, time.time()))
+            held = steady_set_input_vel(capture, since, expected_motor_turns_s(*command))
+            assert set(held) == {0, 1}
         driver.commands.command = None
-        frames = capture.stop()
+        capture.stop()
     finally:
         robot.__exit__()
         driver.close()
-    for node, side in ((0, 0), (1, 1)):
-        sent = set_input_vel(frames, node)
-        for (v, omega), end in windows:
-            steady = [value for stamp, value in sent if end - 0.5 <= stamp <= end - 0.05]
-            expected = expected_motor_turns_s(v, omega)[side]
-            assert len(steady) >= 10, f"node {node}: too few frames for {v, omega}"
-            assert steady == pytest.approx([expected] * len(steady), rel=1e-6), (node, v, omega)
     left, right = expected_motor_turns_s(0.3, 0.5)
     assert left > 0 > right  # the mirrored right motor turns backwards to drive forward
     print(f"(0.3, 0.5) → node 0: {left:.6f}, node 1: {right:.6f} turns/s, as decoded from candump")
