@@ -246,8 +246,8 @@ def test_tracks_an_occluder_slides_over_are_dropped_within_the_checks_period(
     """A nearer object slides over part of the bed (parallax: 5 px a frame against the bed's 1-2 px).
 
     What the occluder covers cannot be seen: a correspondence inside it follows the occluder. The
-    tracks there must be gone within the checks' period (forward-backward and descriptor checks on
-    every 3rd frame, the verification on every frame), and what is reported stays true.
+    tracks there must be gone within the checks' period (the forward-backward pass and the check against
+    the model point on every 4th frame, the verification on every frame), and what is reported stays true.
     """
     poses, images = trajectory
     # Re-anchoring (here only the top-up's) at once, not in a thread: the same steps on every run.
@@ -257,7 +257,7 @@ def test_tracks_an_occluder_slides_over_are_dropped_within_the_checks_period(
     first = tracker.match(images[0], CAMERA)
     low, high = first.pixels.min(axis=0), first.pixels.max(axis=0)
     width = int((high[0] - low[0]) / 3)
-    period = 3  # the default checks run on every 3rd frame
+    period = settings.describe_every  # the checks' period
     wrong_inside, wrong_share = [], []
     for k in range(1, 25):
         left = int(high[0]) - 5 * k  # enters from the right of the bed, moving left
@@ -310,7 +310,7 @@ def test_frame_counts_are_camera_time_at_the_rate_the_stamps_say(model, trajecto
                                                                  reanchored, checked) -> None:
     _, images = trajectory
     tracker = TrackingMatcher(FeatureMatcher.for_model(model), TrackingSettings(
-        reanchor_frames=5, reanchor_in_background=False, frame_counts_at_hz=30.0))
+        reanchor_frames=5, reanchor_in_background=False, frame_counts_at_hz=30.0, describe_every=3))
     frames_checked: list[int] = []
     describe = tracker._check_descriptors  # noqa: SLF001 - which frames the descriptor check ran after
 
@@ -491,7 +491,8 @@ def test_capped_tracks_stay_within_the_cap_spread_over_the_object_and_true(model
 
 def test_at_the_taught_view_reanchored_tracks_are_as_exact_as_detection(model) -> None:  # noqa: ANN001
     """Tracks followed all the way from afar carry their optical-flow steps' error; re-anchoring puts
-    them where detection finds their points, which at the taught view is the taught pixel itself."""
+    them where detection finds their points, which at the taught view is the taught pixel itself. The
+    points detection missed stay as tracked (max_missed_reanchors), no worse than they were."""
     goal = synthetic.render_view(SCENE, intrinsics=INTRINSICS, noise_sigma=1.0, seed=1).image  # taught from it
     poses = approach(20, end=np.zeros(3))
     at_goal = RelativePose(0.0, 0.0, 0.0)
@@ -515,8 +516,15 @@ def test_at_the_taught_view_reanchored_tracks_are_as_exact_as_detection(model) -
         print(f"alignment {alignment.enabled}: before re-anchoring p50 {np.median(before):.3f} px, after "
               f"{np.median(errors):.3f}, detection {np.median(detected_errors):.3f}")
         assert not results[0].reanchored
-        assert np.median(errors) <= np.median(detected_errors) + 0.02
-        assert np.percentile(errors, 90) <= np.percentile(detected_errors, 90) + 0.05
+        found = np.isin(after.reference_indices, detected.reference_indices)
+        assert found.mean() >= 0.8
+        assert np.median(errors[found]) <= np.median(detected_errors) + 0.02
+        assert np.percentile(errors[found], 90) <= np.percentile(detected_errors, 90) + 0.05
+        # Each missed one as it was the frame before the merge (the goal again: nothing moved it since).
+        missed = after.reference_indices[~found]
+        was = dict(zip(results[0].reference_indices.tolist(), before.tolist()))
+        growth = [error - was[index] for index, error in zip(missed.tolist(), errors[~found].tolist()) if index in was]
+        assert len(growth) >= 0.8 * len(missed) and (not growth or np.percentile(growth, 90) <= 0.05)
         medians[alignment.enabled] = np.median(before)
     # Followed without alignment, the tracks carry the flow's steps; aligned on every check they do not.
     assert medians[False] > 0.3 and medians[True] < 0.5 * medians[False]

@@ -172,7 +172,7 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     window_px: Annotated[int, msgspec.Meta(ge=5, le=63)] = 11
     pyramid_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 3
     forward_backward_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
-    forward_backward_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 3
+    forward_backward_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 4
     max_descriptor_distance: Annotated[float, msgspec.Meta(ge=0.0)] = 64.0
     descriptor_margin: Annotated[float, msgspec.Meta(ge=0.0)] = 16.0
     descriptor_floor: Annotated[float, msgspec.Meta(ge=0.0)] = 32.0
@@ -198,10 +198,15 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     max_tracks: Annotated[int, msgspec.Meta(ge=0, le=100000)] = 400
     max_missed_reanchors: Annotated[int, msgspec.Meta(ge=0, le=100)] = 2
     missed_agreement_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.5
-    describe_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 3
+    # 4 (3 before): the replay of 3 x 5 recordings (objservo same-frames --replay --tracking describe_every=N
+    # forward_backward_every=N refine_every=N) is the same against full matching at 3, 4 and 5 and worse at 6
+    # (bed_pushed position p99 1.28 against 1.11 mm); a check of ~300 tracks costs 10-15 ms, so every 4th
+    # frame is a quarter less of the matcher's CPU than every 3rd (bench pipeline: the check 2.5-2.6 against
+    # 3.1-3.8 ms a frame).
+    describe_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 4
     checks_between_frames: bool = True
     align_every: Annotated[int, msgspec.Meta(ge=0, le=100)] = 1
-    refine_every: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 3
+    refine_every: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 4
     refine_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 0
     refine_max_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
     refine_max_age: Annotated[int, msgspec.Meta(ge=1, le=100000)] = 30
