@@ -149,7 +149,7 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         every this-many-th tracked frame (1: every frame); between, the verification guards each frame.
     align_every: each check aligns the tracks of every this-many-th model point onto their taught
         patches (subpixel.py), in turn by model index (1: all), and an aligned track is anchored in that frame:
-        each track is put back on its point every align_every × describe_every tracked frames (3 by default) as
+        each track is put back on its point every align_every × describe_every tracked frames (4 by default) as
         well as at every re-anchoring (whose full matching aligns its matches); the others, and those that will
         not align, are described instead; 0: only re-anchoring aligns, every check describes.
     refine_every: on every this-many-th tracked frame, between frames, each track is followed again from its
