@@ -163,9 +163,9 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         reanchor_frames, refine_max_age) are at this camera rate; at another (measured from the frames'
         stamps) they are scaled to it, as long in time (frames_at); 0: counted as given at any rate.
     `objservo bench matcher --scene sim --only-tracking` (120 frames of each shipped scenario): the tracks'
-    pixel error p99 0.17–1.37 px without either and re-anchoring every 15 frames (912218d), 0.22–0.80 px
-    with both, every track aligned at each check and re-anchoring every 90 (020b499; full matching
-    0.14–0.76 px; components/matcher/README.md).
+    pixel error p99 0.17–1.37 px without either and re-anchoring every 15 frames (912218d), 0.21–0.85 px
+    with both, every track aligned at each check every 4th frame and re-anchoring every 90 (b43adbe; full
+    matching 0.14–0.76 px; components/matcher/README.md).
     """
 
     enabled: bool = True
