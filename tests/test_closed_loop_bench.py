@@ -18,6 +18,7 @@ from components.closed_loop.bench import (
     cpu_seconds,
     matcher_split,
     matcher_time_split,
+    matches_per_frame,
     scenario_at_frame_rate,
     toml_document,
 )
@@ -102,11 +103,16 @@ def test_the_matcher_time_split_is_mean_ms_a_frame_over_the_window() -> None:
              "time_us:publish": 2_500}
     after["time_us:match.track"] = 150_000
     after["time_us:background.reanchor"] = 100_000  # 2 ms a frame of the re-anchoring thread's CPU
-    before["matches"], after["matches"] = 1000, 1000 + 50 * 250
     assert matcher_time_split(before, after) == {"queued": 0.5, "decode": 0.2, "match": 4.0, "publish": 0.05,
-                                                 "background.reanchor": 2.0, "match.track": 3.0, "matches": 250.0}
+                                                 "background.reanchor": 2.0, "match.track": 3.0}
     assert matcher_time_split(after, after) == dict.fromkeys(("queued", "decode", "match", "publish",
-                                                              "background.reanchor", "match.track", "matches"))
+                                                              "background.reanchor", "match.track"))
+
+
+def test_matches_per_frame_is_the_mean_over_the_window() -> None:
+    before, after = {"frames": 100, "matches": 1000}, {"frames": 150, "matches": 1000 + 50 * 250}
+    assert matches_per_frame(before, after) == 250.0
+    assert matches_per_frame(after, after) is None
 
 
 @pytest.mark.e2e
@@ -143,7 +149,7 @@ def test_bench_pipeline_runs_the_system_and_reports_every_stage(tmp_path: Path) 
     split = report["matcher_frames"]
     assert set(split) == {"tracked", "topped_up", "full", "reanchored"} and all(v >= 0 for v in split.values())
     assert split["tracked"] + split["topped_up"] + split["full"] >= 1 and report["tracking"] is True
-    assert report["matcher_time_ms_per_frame"]["matches"] > 0
+    assert report["matcher_matches_per_frame"] > 0
     assert report["dropped_before_estimator"] == report["frames_dropped"]["pose"]
     errors = report["estimate_error"]
     assert errors["samples"] == 0 or 0.0 <= errors["position_mm_p50"] <= errors["position_mm_p99"]

@@ -240,7 +240,8 @@ def test_a_check_aligns_the_tracks_and_describes_only_those_that_will_not_align(
     assert [order[i] for i in after.reference_indices.tolist()] == sorted(order[i] for i in after.reference_indices.tolist())
 
 
-@pytest.mark.parametrize("forward_backward_every", [1, 3])
+# On every frame, and on the checks' frames as by default.
+@pytest.mark.parametrize("forward_backward_every", [1, TrackingSettings().forward_backward_every])
 def test_tracks_an_occluder_slides_over_are_dropped_within_the_checks_period(
         model, trajectory, forward_backward_every: int) -> None:  # noqa: ANN001
     """A nearer object slides over part of the bed (parallax: 5 px a frame against the bed's 1-2 px).

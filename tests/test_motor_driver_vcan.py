@@ -224,25 +224,19 @@ def start(workdir: Path, **sections: dict) -> tuple[DriverUnderTest, EmulatedRob
 
 
 def steady_set_input_vel(capture: Capture, since: float, expected: tuple[float, float], frames: int = 10,
-                         timeout_s: float = WAIT_S) -> dict[int, list[float]]:
+                         timeout_s: float = WAIT_S) -> None:
     """Wait until each node's Set_Input_Vel frames on the bus since `since` end in `frames` in a row at its
-    expected value (after the ramp); returns them per node. Waits for the bus, not a clock: inside UML the
+    expected value (after the ramp). Waits for the bus, not a clock: inside UML the
     whole machine stalls now and then, and a stall of the command stream rightly makes the driver send zero
     (its watchdog) before the commands resume."""
-    held: dict[int, list[float]] = {}
-
     def holds() -> bool:
         time.sleep(0.2)  # reading and decoding the capture costs the slow machine the driver runs on
         captured = [f for f in capture.read() if f.stamp >= since]
-        for node in (0, 1):
-            last = [value for _, value in set_input_vel(captured, node)][-frames:]
-            if len(last) < frames or last != pytest.approx([expected[node]] * frames, rel=1e-6):
-                return False
-            held[node] = last
-        return True
+        lasts = [[value for _, value in set_input_vel(captured, node)][-frames:] for node in (0, 1)]
+        return all(len(last) == frames and last == pytest.approx([expected[node]] * frames, rel=1e-6)
+                   for node, last in enumerate(lasts))
 
     wait_until(holds, timeout_s, f"{frames} Set_Input_Vel frames in a row at {expected} on both nodes")
-    return held
 
 
 def test_commanded_twist_gives_the_right_set_input_vel_on_both_node_ids(workdir: Path) -> None:
@@ -253,8 +247,7 @@ def test_commanded_twist_gives_the_right_set_input_vel_on_both_node_ids(workdir:
         for command in ((0.3, 0.5), (-0.2, -0.8), (0.0, 1.0)):
             since = time.time()  # candump's stamps are the same wall clock
             driver.commands.command = command
-            held = steady_set_input_vel(capture, since, expected_motor_turns_s(*command))
-            assert set(held) == {0, 1}
+            steady_set_input_vel(capture, since, expected_motor_turns_s(*command))
         driver.commands.command = None
         capture.stop()
     finally:

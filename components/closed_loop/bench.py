@@ -284,6 +284,7 @@ def _measure(options: BenchOptions, supervisor, trace: PipelineTrace, probe: _Pr
         result["cpu_percent_of_one_core"] = cpu_percent(before, after, wall)
         result["matcher_frames"] = matcher_split(modes_before, modes_after)
         result["matcher_time_ms_per_frame"] = matcher_time_split(modes_before, modes_after)
+        result["matcher_matches_per_frame"] = matches_per_frame(modes_before, modes_after)
         with probe._score_lock:  # noqa: SLF001 - the probe's own lock
             errors = probe.score.estimate_error_summary()
         result["estimate_error"] = errors  # with the worst five poses, for diagnosis
@@ -311,17 +312,20 @@ def matcher_time_split(before: dict[str, int], after: dict[str, int]) -> dict[st
     """Where the matcher's time went, mean ms a frame over the window (its status counters time_us:*):
     waiting for its thread after Zenoh handed the image over, decoding it, matching, publishing, and after
     the frame was out the tracker's checks and merge (between.*, not in the frame's latency), and the CPU of
-    the re-anchorings' full matching in their thread (background.*); `matches`: the mean matches a frame."""
+    the re-anchorings' full matching in their thread (background.*)."""
     frames = after.get("frames", 0) - before.get("frames", 0)
     # The matching's own steps (its timings: track, describe, top_up, verify; full matching's detect, ...).
     substeps = sorted(key.removeprefix("time_us:") for key in after
                       if key.startswith(("time_us:match.", "time_us:between.", "time_us:background.")))
-    split: dict[str, float | None] = {
-        step: (None if frames <= 0 else
-               round((after.get(f"time_us:{step}", 0) - before.get(f"time_us:{step}", 0)) / frames / 1000, 2))
-        for step in (*MATCHER_STEPS, *substeps)}
-    split["matches"] = None if frames <= 0 else round((after.get("matches", 0) - before.get("matches", 0)) / frames, 1)
-    return split
+    return {step: (None if frames <= 0 else
+                   round((after.get(f"time_us:{step}", 0) - before.get(f"time_us:{step}", 0)) / frames / 1000, 2))
+            for step in (*MATCHER_STEPS, *substeps)}
+
+
+def matches_per_frame(before: dict[str, int], after: dict[str, int]) -> float | None:
+    """The matcher's mean correspondences a frame over the window (its status counter `matches`)."""
+    frames = after.get("frames", 0) - before.get("frames", 0)
+    return None if frames <= 0 else round((after.get("matches", 0) - before.get("matches", 0)) / frames, 1)
 
 
 def run_bench(options: BenchOptions, argv: list[str]) -> int:
@@ -451,7 +455,8 @@ def format_markdown(result: dict[str, object]) -> str:
                       if step.startswith("background.") and value is not None}
         text += ("; in the re-anchoring thread (its CPU), " + ", ".join(
             f"{step} {value:.2f}" for step, value in background.items()) if background else "")
-        text += f"; {steps['matches']:g} matches a frame." if steps.get("matches") is not None else "."
+        matches = result.get("matcher_matches_per_frame")
+        text += f"; {matches:g} matches a frame." if matches is not None else "."
     if errors.get("samples"):
         text += (f" Estimate error against ground truth: position p50 {errors['position_mm_p50']:.2f} mm, "
                  f"p99 {errors['position_mm_p99']:.2f} mm; heading p50 {errors['heading_deg_p50']:.3f}°, "
