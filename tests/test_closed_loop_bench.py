@@ -93,8 +93,10 @@ def test_toml_document_round_trips_nested_tables_arrays_and_strings() -> None:
 
 def test_the_matcher_split_is_the_counters_difference_over_the_window() -> None:
     before = {"mode:tracked": 10, "mode:full": 2, "frames": 12, "reanchored": 1}
-    after = {"mode:tracked": 40, "mode:full": 3, "mode:topped_up": 4, "frames": 47, "reanchored": 3}
-    assert matcher_split(before, after) == {"tracked": 30, "topped_up": 4, "full": 1, "reanchored": 2}
+    after = {"mode:tracked": 40, "mode:full": 3, "mode:topped_up": 4, "frames": 47, "reanchored": 3,
+             "tracking:prediction_dropped": 5}
+    assert matcher_split(before, after) == {"tracked": 30, "topped_up": 4, "full": 1, "reanchored": 2,
+                                            "prediction_dropped": 5}
 
 
 def test_the_matcher_time_split_is_mean_ms_a_frame_over_the_window() -> None:
@@ -147,7 +149,8 @@ def test_bench_pipeline_runs_the_system_and_reports_every_stage(tmp_path: Path) 
     cpu = report["cpu_percent_of_one_core"]
     assert set(cpu) == {"sim", "camera", "matcher", "estimator", "controller", "motor_driver"}
     split = report["matcher_frames"]
-    assert set(split) == {"tracked", "topped_up", "full", "reanchored"} and all(v >= 0 for v in split.values())
+    assert set(split) == {"tracked", "topped_up", "full", "reanchored", "prediction_dropped"} and \
+        all(v >= 0 for v in split.values())
     assert split["tracked"] + split["topped_up"] + split["full"] >= 1 and report["tracking"] is True
     assert report["matcher_matches_per_frame"] > 0
     assert report["dropped_before_estimator"] == report["frames_dropped"]["pose"]

@@ -592,3 +592,51 @@ def test_points_a_reanchoring_misses_stay_tracked_for_max_missed_reanchors(model
     else:
         assert kept_counts[0] >= 0.8 * len(missed_points) and kept_counts[1] >= 0.8 * kept_counts[0]
         assert kept_counts[2] == kept_counts[3] == 0  # missed three times in a row: gone
+
+
+def turning(step_rad: float, moving: int, standing: int) -> list[RelativePose]:
+    """A turn on the spot at `step_rad` a frame (fx·step pixels of image motion), then standing still."""
+    turn = [RelativePose(-0.2 + step_rad * k, 0.5, 0.05) for k in range(moving)]
+    return turn + [turn[-1]] * standing
+
+
+# 0.035 rad a frame: 21 px of image motion, four times what Lucas–Kanade follows at pyramid level 0 alone.
+FAST_TURN_RAD = 0.035
+
+
+def test_the_motion_prediction_follows_a_fast_turn_at_the_finest_level_through_a_dropped_frame(model) -> None:  # noqa: ANN001
+    poses = turning(FAST_TURN_RAD, 12, 0)
+    skipped = 6  # the camera's frame 6 never reaches the matcher: 42 px between frames 5 and 7
+    frames = [(k, pose, view(pose, 40 + k)) for k, pose in enumerate(poses) if k != skipped]
+    predicted = TrackingMatcher(FeatureMatcher.for_model(model), TrackingSettings(predicted_levels=0))
+    whole = TrackingMatcher(FeatureMatcher.for_model(model), TrackingSettings(predict_motion=False))
+    compared, refound = 0, False
+    for k, pose, image in frames:
+        with_prediction, without = predicted.match(image, CAMERA, k / 30), whole.match(image, CAMERA, k / 30)
+        # The finest level alone followed 21 px a frame (42 over the dropped one): the prediction, scaled by
+        # the stamps' interval, was within a few pixels every frame.
+        assert predicted.events().get("prediction_dropped", 0) == 0, f"frame {k}"
+        assert (with_prediction.mode is MatchMode.FULL) == (k == 0), f"frame {k}: {with_prediction.mode}"
+        assert len(with_prediction) > 50 and np.percentile(errors_px(model, with_prediction, pose), 99) < 1.0
+        # Over the dropped frame's 42 px the whole pyramid lost the tracks and matched in full.
+        refound = refound or (k > 0 and without.mode is MatchMode.FULL)
+        if k > 0 and not refound:
+            # Until then it followed the same tracks from where they were: the same pixels, to its tolerance.
+            assert np.array_equal(with_prediction.reference_indices, without.reference_indices)
+            assert np.max(np.abs(with_prediction.pixels - without.pixels)) < 0.1
+            compared += 1
+    assert compared >= skipped - 1
+
+
+def test_a_sudden_stop_drops_the_prediction_for_the_whole_pyramid_and_the_tracks_stay_true(model) -> None:  # noqa: ANN001
+    poses = turning(FAST_TURN_RAD, 8, 4)
+    tracker = TrackingMatcher(FeatureMatcher.for_model(model))
+    dropped = []
+    for k, pose in enumerate(poses):
+        result = tracker.match(view(pose, 60 + k), CAMERA, k / 30)
+        dropped.append(tracker.events().get("prediction_dropped", 0))
+        assert (result.mode is MatchMode.FULL) == (k == 0), f"frame {k}: {result.mode}"
+        assert np.percentile(errors_px(model, result, pose), 99) < 1.0
+    # Continued, the turn put every track 21 px past where it stopped: the frame after the stop, and only it,
+    # is followed without the prediction; from the next one the prediction is the standstill.
+    assert dropped == [0] * 8 + [1, 0, 0, 0]

@@ -297,11 +297,13 @@ def _measure(options: BenchOptions, supervisor, trace: PipelineTrace, probe: _Pr
 
 
 def matcher_split(before: dict[str, int], after: dict[str, int]) -> dict[str, int]:
-    """The matcher's frames in the window by how they were matched (its status counters mode:*), and the
-    re-anchorings merged meanwhile (full matching in the background, `reanchored`)."""
+    """The matcher's frames in the window by how they were matched (its status counters mode:*), the
+    re-anchorings merged meanwhile (full matching in the background, `reanchored`), and the tracked frames whose
+    motion prediction was dropped for the whole pyramid (`tracking:prediction_dropped`, tracking.py)."""
     split = {mode: after.get(f"mode:{mode}", 0) - before.get(f"mode:{mode}", 0)
              for mode in ("tracked", "topped_up", "full")}
-    split["reanchored"] = after.get("reanchored", 0) - before.get("reanchored", 0)
+    for name, counter in (("reanchored", "reanchored"), ("prediction_dropped", "tracking:prediction_dropped")):
+        split[name] = after.get(counter, 0) - before.get(counter, 0)
     return split
 
 
@@ -440,7 +442,8 @@ def format_markdown(result: dict[str, object]) -> str:
             f"{frames['pose']} reached the estimator and {frames['can_send']} the bus "  # type: ignore[index]
             f"({result.get('dropped_before_estimator')} dropped before the estimator). Matcher frames: "
             f"{split.get('tracked', 0)} tracked, {split.get('topped_up', 0)} topped up, "
-            f"{split.get('full', 0)} matched in full; {split.get('reanchored', 0)} re-anchorings merged.")
+            f"{split.get('full', 0)} matched in full; {split.get('reanchored', 0)} re-anchorings merged; "
+            f"{split.get('prediction_dropped', 0)} tracked without the motion prediction.")
     steps = result.get("matcher_time_ms_per_frame") or {}
     if all(steps.get(step) is not None for step in MATCHER_STEPS):
         text += (" In the matcher, mean ms a frame: " +

@@ -134,6 +134,8 @@ def _serve(matcher: TrackingMatcher, model: ReferenceModel, config: MatcherConfi
                 node.count(f"time_us:between.{step}", int(seconds * 1e6))
             for step, seconds in matcher.background_seconds().items():
                 node.count(f"time_us:background.{step}", int(seconds * 1e6))
+            for event, count in matcher.events().items():
+                node.count(f"tracking:{event}", count)
             node.count("frames")
             node.count(f"mode:{result.mode.value}")
             if result.reanchored:

@@ -15,6 +15,15 @@ costs a few milliseconds:
    as the forward one and, on the shipped scenes, drops 2 tracks in 10 000: by
    default it runs with the descriptor check (step 2), between frames (below),
    and the verification (step 3) guards every frame.
+   Each track starts where the last frame's image motion, continued, puts it
+   (`predict_motion`): an affine map fitted to the last frame's verified tracks,
+   scaled by the stamps' intervals (a dropped frame doubles it).  What is left
+   is a pixel or two of acceleration, which `predicted_levels` pyramid levels
+   follow; each level costs Lucas–Kanade about as much as the finest, so one
+   instead of three is half of the frame's largest step.  A track the shallow
+   pyramid loses is followed again with the whole pyramid from where it was,
+   and when the tracks' median correction from the prediction exceeds
+   `prediction_max_px` (the motion changed: a stop, a turn) all of them are.
 2. **Check each track against its model point**, not against the previous
    frame, on every `describe_every`-th tracked frame (between, the verification
    guards every frame): first it is aligned onto its taught patch
@@ -118,6 +127,11 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     enabled: False matches every frame in full (the reference path).
     window_px, pyramid_levels: Lucas–Kanade's window and pyramid depth (the largest
         motion followed is about window × 2^levels pixels between frames).
+    predict_motion: each track starts where the last frame's image motion (an affine map of its verified
+        tracks), continued over the stamps' interval, puts it; predicted_levels: then this many pyramid levels
+        follow it (the motion left is the change of a frame's motion); prediction_max_px: a median correction
+        above this and the prediction is dropped for the frame: every track followed with pyramid_levels from
+        where it was (as is any track the shallow pyramid loses).
     forward_backward_px: a track must come back this close to where it started.
     forward_backward_every: the backward pass runs on every this-many-th tracked frame (1: every
         frame); with describe_every equal, on the same frames as the descriptor check.
@@ -171,6 +185,11 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     enabled: bool = True
     window_px: Annotated[int, msgspec.Meta(ge=5, le=63)] = 11
     pyramid_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 3
+    predict_motion: bool = True
+    # 1: Lucas–Kanade's basin at 1 level and an 11 px window is ~10 px, several times the prediction's error at
+    # parking speeds (a frame's change of motion: ~1 px); 0 would leave ~5 px.
+    predicted_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 1
+    prediction_max_px: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 3.0
     forward_backward_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
     forward_backward_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 4
     max_descriptor_distance: Annotated[float, msgspec.Meta(ge=0.0)] = 64.0
@@ -396,11 +415,18 @@ class TrackingMatcher:
         self._background_s: dict[str, float] = {}  # CPU s of the re-anchorings finished since last asked
         self._frame_rate = FrameRate()
         self.periods = _Periods.of(settings, None)  # the frame counts at the camera's rate, this frame
+        # The image motion from the frame before the previous one to the previous one (predict_motion), and
+        # the stamps' interval from the previous frame to this one (None: unknown, taken as the motion's).
+        self._motion: _ImageMotion | None = None
+        self._last_stamp_s: float | None = None
+        self._interval_s: float | None = None
+        self._events: dict[str, int] = {}  # counts since last asked (events())
 
     def reset(self) -> None:
         """Forget the tracks: the next frame is matched in full."""
         self._previous, self._tracks, self._acquired, self._since_full = None, None, None, 0
         self._motion_model = None
+        self._motion = None
         self._job = None  # a re-anchoring still running finishes unread
         self._pending = None
         self._merged = False
@@ -449,6 +475,8 @@ class TrackingMatcher:
         if stamp_s is not None:
             self._frame_rate.add(stamp_s)
             self.periods = _Periods.of(settings, self._frame_rate.hz)
+        last, self._last_stamp_s = self._last_stamp_s, stamp_s
+        self._interval_s = None if stamp_s is None or last is None or stamp_s <= last else stamp_s - last
         merged, self._merged = self._merged, False
         if settings.enabled and self.tracking and self._previous is not None:
             result = self._track(gray, camera, time.perf_counter())
@@ -485,6 +513,16 @@ class TrackingMatcher:
             self._tracks = self._refined(self._tracks, self._previous)
         self._forget_anchors()
         return {"check": checked - start, "merge": merged - checked, "refine": time.perf_counter() - merged}
+
+    def events(self) -> dict[str, int]:
+        """What the tracker counts since the last call: "prediction_dropped" (frames whose motion prediction was
+        dropped for the whole pyramid), "prediction_retracked" (tracks the shallow pyramid lost, followed again)."""
+        counted, self._events = self._events, {}
+        return counted
+
+    def _count(self, event: str, increment: int = 1) -> None:
+        if increment:
+            self._events[event] = self._events.get(event, 0) + increment
 
     def background_seconds(self) -> dict[str, float]:
         """CPU seconds spent off the frames' path since the last call: the re-anchorings' full matching
@@ -552,6 +590,7 @@ class TrackingMatcher:
         self._acquired = self._tracks
         self._full_count = self._target_count(len(result))
         self._motion_model = None
+        self._motion = None  # no frame-to-frame motion seen yet
         timings = dict(result.timings_s)
         timings["total"] = time.perf_counter() - start
         return _replace(result, timings_s=timings, mode=MatchMode.FULL, tracked=0)
@@ -565,7 +604,12 @@ class TrackingMatcher:
         round_trip = self._tracked_frames % self.periods.forward_backward_every == 0
         describe_now = self._tracked_frames % self.periods.describe_every == 0
         later = settings.checks_between_frames
-        tracks, started_at = self._follow(self._tracks, self._previous, gray, round_trip=round_trip and not later)
+        motion, self._motion = self._motion, None  # kept only if this frame's verification says what it is
+        predicted = None if motion is None or not settings.predict_motion else \
+            motion.predict(self._tracks.pixels, self._interval_s)
+        tracks, started_at = self._follow(self._tracks, self._previous, gray, round_trip=round_trip and not later,
+                                          predicted=predicted)
+        motion = _ImageMotion.fit(started_at, tracks.pixels, self._interval_s) if settings.predict_motion else None
         followed = time.perf_counter()
         if describe_now and not later:
             tracks = self._checked(tracks, gray)
@@ -595,6 +639,7 @@ class TrackingMatcher:
         kept = tracks.subset(keep)
         self._tracks = kept
         self._since_full += 1
+        self._motion = motion
         if later and (round_trip or describe_now):
             # Where each kept track started, for the backward pass: a top-up's new tracks have no start
             # (they were found in this frame, not followed into it) and stay at their pixel.
@@ -738,16 +783,34 @@ class TrackingMatcher:
         return result.inliers, result.verified
 
     def _follow(self, tracks: Tracks, previous: npt.NDArray[np.uint8], gray: npt.NDArray[np.uint8], *,
-                round_trip: bool = True) -> tuple[Tracks, FloatArray]:
+                round_trip: bool = True, predicted: FloatArray | None = None) -> tuple[Tracks, FloatArray]:
         """Lucas–Kanade, forward and (round_trip) back; tracks that fail either way, or leave the image, are
-        dropped. Returns the survivors and where each started (its pixel in `previous`)."""
+        dropped. `predicted`: where each is expected in `gray` (predict_motion; None: where it was, with the whole
+        pyramid). Returns the survivors and where each started (its pixel in `previous`)."""
         if len(tracks) == 0:
             return tracks, tracks.pixels
-        forward, keep = self._flow(tracks.pixels, previous, gray)
+        forward, keep = self._flow_predicted(tracks.pixels, previous, gray, predicted)
         if round_trip:
             backward, back_ok = self._flow(forward, gray, previous)
             keep &= back_ok & (np.linalg.norm(backward - tracks.pixels, axis=1) <= self.settings.forward_backward_px)
         return tracks.subset(keep).moved_to(forward[keep]), tracks.pixels[keep]
+
+    def _flow_predicted(self, pixels: FloatArray, before: npt.NDArray[np.uint8], after: npt.NDArray[np.uint8],
+                        predicted: FloatArray | None) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+        """_flow from the predicted pixels with predicted_levels; the tracks it loses again with the whole pyramid
+        from where they were, and all of them when the median correction says the prediction was wrong."""
+        if predicted is None:
+            return self._flow(pixels, before, after)
+        settings = self.settings
+        moved, ok = self._flow(pixels, before, after, initial=predicted, levels=settings.predicted_levels)
+        if not ok.any() or np.median(np.linalg.norm(moved[ok] - predicted[ok], axis=1)) > settings.prediction_max_px:
+            self._count("prediction_dropped")
+            return self._flow(pixels, before, after)
+        lost = np.flatnonzero(~ok)
+        if len(lost):
+            self._count("prediction_retracked", len(lost))
+            moved[lost], ok[lost] = self._flow(pixels[lost], before, after)
+        return moved, ok
 
     def _flow(self, pixels: FloatArray, before: npt.NDArray[np.uint8], after: npt.NDArray[np.uint8], *,
               initial: FloatArray | None = None, levels: int | None = None
@@ -956,6 +1019,55 @@ def apply_gain_stretch(gray: npt.NDArray[np.uint8], cumulative_histogram: npt.ND
                        low_percentile: float = 1.0, high_percentile: float = 99.0) -> npt.NDArray[np.uint8]:
     """interfaces.features.normalize_gain from a cumulative histogram already made (the same table)."""
     return gain_stretch(gray, cumulative_histogram, low_percentile, high_percentile)
+
+
+@dataclass(frozen=True)
+class _ImageMotion:
+    """The image motion of one frame interval: x ↦ A·x + b fitted to the tracks followed through it (affine:
+    the object's shift, turn and growth in the image, to the first order), and that interval [s] (None: unknown)."""
+
+    linear: FloatArray  # A (2, 2)
+    offset: FloatArray  # b (2,)
+    interval_s: float | None
+
+    # Fewer tracks than this say too little about an affine map (6 parameters) to predict from.
+    MIN_TRACKS = 12
+
+    @classmethod
+    def fit(cls, before: FloatArray, after: FloatArray, interval_s: float | None) -> _ImageMotion | None:
+        """Least squares over the tracks, then again over those within 3× the median residual of the first fit
+        (a track that jumped, or a point off the object's motion, does not bend the map); None when too few
+        tracks or a degenerate spread."""
+        if len(before) < cls.MIN_TRACKS:
+            return None
+        centre = before.mean(axis=0)
+        design = np.column_stack((before - centre, np.ones(len(before))))
+        use = np.ones(len(before), bool)
+        for _ in range(2):
+            if np.count_nonzero(use) < cls.MIN_TRACKS:
+                return None
+            solution, _, rank, _ = np.linalg.lstsq(design[use], after[use], rcond=None)
+            if rank < 3 or not np.all(np.isfinite(solution)):
+                return None
+            residual = np.linalg.norm(design @ solution - after, axis=1)
+            use = residual <= max(3.0 * float(np.median(residual)), _FIT_FLOOR_PX)
+        linear = solution[:2].T
+        return cls(linear, solution[2] - linear @ centre, interval_s)
+
+    def predict(self, pixels: FloatArray, interval_s: float | None) -> FloatArray:
+        """Where `pixels` go over `interval_s` at this motion (its displacement scaled by the intervals' ratio;
+        either unknown: one interval)."""
+        displacement = pixels @ self.linear.T + self.offset - pixels
+        if interval_s is not None and self.interval_s:
+            displacement *= min(interval_s / self.interval_s, _MAX_PREDICTED_INTERVALS)
+        return pixels + displacement
+
+
+# Residuals under this are Lucas–Kanade's own noise: no track is left out of the refit for them.
+_FIT_FLOOR_PX = 0.5
+# A prediction over more of the fitted motion's intervals than this (frames dropped, a stall) would guess far
+# off: beyond it the median correction drops it anyway, and the whole pyramid follows from where the tracks were.
+_MAX_PREDICTED_INTERVALS = 4.0
 
 
 @dataclass(frozen=True)
