@@ -640,3 +640,26 @@ def test_a_sudden_stop_drops_the_prediction_for_the_whole_pyramid_and_the_tracks
     # Continued, the turn put every track 21 px past where it stopped: the frame after the stop, and only it,
     # is followed without the prediction; from the next one the prediction is the standstill.
     assert dropped == [0] * 8 + [1, 0, 0, 0]
+
+
+def test_the_image_motion_is_the_least_squares_affine_map_of_the_tracks() -> None:
+    from components.matcher.tracking import _ImageMotion
+
+    rng = np.random.default_rng(3)
+    before = rng.uniform(0, 640, (200, 2))
+    linear, offset = np.array([[1.02, 0.05], [-0.04, 0.98]]), np.array([12.0, -7.0])
+    after = before @ linear.T + offset + rng.normal(0, 0.2, before.shape)
+    motion = _ImageMotion.fit(before, after, 1 / 30)
+    # The independent truth: numpy's least squares on the same design.
+    solution = np.linalg.lstsq(np.column_stack((before, np.ones(len(before)))), after, rcond=None)[0]
+    np.testing.assert_allclose(motion.linear, solution[:2].T, atol=1e-9)
+    np.testing.assert_allclose(motion.offset, solution[2], atol=1e-7)
+    # Continued over twice the interval (a frame dropped): twice the displacement.
+    points = np.array([[100.0, 200.0], [500.0, 50.0]])
+    step = points @ motion.linear.T + motion.offset - points
+    np.testing.assert_allclose(motion.predict(points, 2 / 30), points + 2 * step)
+    np.testing.assert_allclose(motion.predict(points, None), points + step)
+    # Points on a line fix no affine map; too few fix nothing worth predicting from.
+    line = np.column_stack((before[:, 0], 2 * before[:, 0] + 1))
+    assert _ImageMotion.fit(line, line + 3, 1 / 30) is None
+    assert _ImageMotion.fit(before[:5], after[:5], 1 / 30) is None

@@ -16,7 +16,7 @@ costs a few milliseconds:
    default it runs with the descriptor check (step 2), between frames (below),
    and the verification (step 3) guards every frame.
    Each track starts where the last frame's image motion, continued, puts it
-   (`predict_motion`): an affine map fitted to the last frame's verified tracks,
+   (`predict_motion`): an affine map fitted to the last frame's followed tracks,
    scaled by the stamps' intervals (a dropped frame doubles it).  What is left
    is a pixel or two of acceleration, which `predicted_levels` pyramid levels
    follow; each level costs Lucas–Kanade about as much as the finest, so one
@@ -127,7 +127,7 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     enabled: False matches every frame in full (the reference path).
     window_px, pyramid_levels: Lucas–Kanade's window and pyramid depth (the largest
         motion followed is about window × 2^levels pixels between frames).
-    predict_motion: each track starts where the last frame's image motion (an affine map of its verified
+    predict_motion: each track starts where the last frame's image motion (an affine map of its followed
         tracks), continued over the stamps' interval, puts it; predicted_levels: then this many pyramid levels
         follow it (the motion left is the change of a frame's motion); prediction_max_px: a median correction
         above this and the prediction is dropped for the frame: every track followed with pyramid_levels from
@@ -1035,24 +1035,14 @@ class _ImageMotion:
 
     @classmethod
     def fit(cls, before: FloatArray, after: FloatArray, interval_s: float | None) -> _ImageMotion | None:
-        """Least squares over the tracks, then again over those within 3× the median residual of the first fit
-        (a track that jumped, or a point off the object's motion, does not bend the map); None when too few
-        tracks or a degenerate spread."""
+        """Least squares over the tracks followed (the verification has not seen them yet: a few wrong ones bend
+        the map by a fraction of their error over the count, which the next frame's Lucas–Kanade absorbs, and a
+        prediction that is far off is dropped by its median correction); None when too few tracks or a
+        degenerate spread."""
         if len(before) < cls.MIN_TRACKS:
             return None
-        centre = before.mean(axis=0)
-        design = np.column_stack((before - centre, np.ones(len(before))))
-        use = np.ones(len(before), bool)
-        for _ in range(2):
-            if np.count_nonzero(use) < cls.MIN_TRACKS:
-                return None
-            solution, _, rank, _ = np.linalg.lstsq(design[use], after[use], rcond=None)
-            if rank < 3 or not np.all(np.isfinite(solution)):
-                return None
-            residual = np.linalg.norm(design @ solution - after, axis=1)
-            use = residual <= max(3.0 * float(np.median(residual)), _FIT_FLOOR_PX)
-        linear = solution[:2].T
-        return cls(linear, solution[2] - linear @ centre, interval_s)
+        linear, offset = _affine_least_squares(before, after)
+        return None if linear is None else cls(linear, offset, interval_s)
 
     def predict(self, pixels: FloatArray, interval_s: float | None) -> FloatArray:
         """Where `pixels` go over `interval_s` at this motion (its displacement scaled by the intervals' ratio;
@@ -1063,8 +1053,21 @@ class _ImageMotion:
         return pixels + displacement
 
 
-# Residuals under this are Lucas–Kanade's own noise: no track is left out of the refit for them.
-_FIT_FLOOR_PX = 0.5
+def _affine_least_squares(before: FloatArray, after: FloatArray) -> tuple[FloatArray | None, FloatArray]:
+    """A, b minimising Σ|A·before + b − after|²: with the points centred the normal equations split into the
+    2 × 2 system of A and b = mean(after) − A·mean(before) (numpy's lstsq, LAPACK's, costs as much as this whole
+    fit in its call alone, on every tracked frame's path). A is None when the points are (nearly) on a line."""
+    mean_before, mean_after = before.mean(axis=0), after.mean(axis=0)
+    centred = before - mean_before
+    scatter = centred.T @ centred
+    determinant = scatter[0, 0] * scatter[1, 1] - scatter[0, 1] ** 2
+    if not determinant > 1e-9 * max(float(np.trace(scatter)) ** 2, 1e-300):
+        return None, mean_after
+    inverse = np.array([[scatter[1, 1], -scatter[0, 1]], [-scatter[0, 1], scatter[0, 0]]]) / determinant
+    linear = ((after - mean_after).T @ centred) @ inverse
+    return linear, mean_after - linear @ mean_before
+
+
 # A prediction over more of the fitted motion's intervals than this (frames dropped, a stall) would guess far
 # off: beyond it the median correction drops it anyway, and the whole pyramid follows from where the tracks were.
 _MAX_PREDICTED_INTERVALS = 4.0
