@@ -663,3 +663,15 @@ def test_the_image_motion_is_the_least_squares_affine_map_of_the_tracks() -> Non
     line = np.column_stack((before[:, 0], 2 * before[:, 0] + 1))
     assert _ImageMotion.fit(line, line + 3, 1 / 30) is None
     assert _ImageMotion.fit(before[:5], after[:5], 1 / 30) is None
+
+
+def test_default_toml_documents_every_tracking_setting_at_its_default() -> None:
+    # `--tracking KEY=VALUE` (bench, sim) checks keys against this file: a setting missing from it cannot be
+    # weighed from the command line.
+    import tomllib
+    from pathlib import Path
+
+    documented = tomllib.loads((Path(__file__).parents[1] / "components/matcher/default.toml").read_text())["tracking"]
+    defaults = msgspec.structs.asdict(TrackingSettings())
+    assert set(documented) == set(defaults)
+    assert documented == pytest.approx(defaults)
