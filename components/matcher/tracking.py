@@ -803,7 +803,10 @@ class TrackingMatcher:
             return self._flow(pixels, before, after)
         settings = self.settings
         moved, ok = self._flow(pixels, before, after, initial=predicted, levels=settings.predicted_levels)
-        if not ok.any() or np.median(np.linalg.norm(moved[ok] - predicted[ok], axis=1)) > settings.prediction_max_px:
+        correction = moved[ok] - predicted[ok]
+        # The median correction above prediction_max_px, counted (half of them beyond it) rather than sorted.
+        beyond = np.count_nonzero(np.einsum("ij,ij->i", correction, correction) > settings.prediction_max_px ** 2)
+        if not ok.any() or 2 * beyond > len(correction):
             self._count("prediction_dropped")
             return self._flow(pixels, before, after)
         lost = np.flatnonzero(~ok)
