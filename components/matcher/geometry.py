@@ -85,8 +85,12 @@ def _null_vectors(rows: FloatArray) -> FloatArray:
 
 
 def _refit(rows: FloatArray, weights: FloatArray) -> FloatArray:
-    _, _, vt = np.linalg.svd(rows * weights[:, None], full_matrices=False)
-    return vt[-1]
+    """The e (unit, sign free) minimising the weighted residuals: the weighted rows' least singular vector, as
+    the least eigenvector of their 4 × 4 scatter (half the cost of the SVD of the (N, 4) rows, on every tracked
+    frame; squaring the condition is harmless at float64 for rows of normalised coordinates)."""
+    weighted = rows * weights[:, None]
+    _, vectors = np.linalg.eigh(weighted.T @ weighted)
+    return vectors[:, 0]
 
 
 def verify_planar_motion(reference_xy: FloatArray, query_xy: FloatArray, fx: float, fy: float, *,

@@ -96,6 +96,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
+import statistics
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -258,7 +260,9 @@ class FrameRate:
         """None until three intervals were seen."""
         if len(self._stamps) < 4:
             return None
-        return 1.0 / float(np.median(np.diff(np.asarray(self._stamps))))
+        # statistics.median of 15 Python floats: numpy's costs ~10x as much per frame for this size.
+        stamps = list(self._stamps)
+        return 1.0 / statistics.median(b - a for a, b in zip(stamps, stamps[1:]))
 
 
 @dataclass(frozen=True)
@@ -1011,11 +1015,12 @@ REANCHOR_NICENESS = 10
 def _crop(pixels: FloatArray, margin: int, shape: tuple[int, ...], grid: int) -> tuple[tuple[int, int], tuple[int, int]]:
     """The box around `pixels` grown by `margin`, inside the image, its corner on a `grid`-pixel grid."""
     height, width = shape[:2]
-    x0, y0 = (np.floor(pixels.min(axis=0)).astype(int) - margin).clip(0)
-    x0, y0 = x0 // grid * grid, y0 // grid * grid
-    x1 = int(min(width, np.ceil(pixels[:, 0].max()) + margin + 1))
-    y1 = int(min(height, np.ceil(pixels[:, 1].max()) + margin + 1))
-    return (int(x0), int(y0)), (x1, y1)
+    # Four numbers: in Python floats (numpy's per-call cost was most of this function's).
+    (low_x, low_y), (high_x, high_y) = pixels.min(axis=0).tolist(), pixels.max(axis=0).tolist()
+    x0, y0 = max(math.floor(low_x) - margin, 0) // grid * grid, max(math.floor(low_y) - margin, 0) // grid * grid
+    x1 = min(width, math.ceil(high_x) + margin + 1)
+    y1 = min(height, math.ceil(high_y) + margin + 1)
+    return (x0, y0), (x1, y1)
 
 
 def apply_gain_stretch(gray: npt.NDArray[np.uint8], cumulative_histogram: npt.NDArray[np.int64],
