@@ -18,7 +18,7 @@ from components.closed_loop.bench import (
     cpu_seconds,
     matcher_split,
     matcher_time_split,
-    matches_per_frame,
+    mean_per_frame,
     scenario_at_frame_rate,
     toml_document,
 )
@@ -111,10 +111,12 @@ def test_the_matcher_time_split_is_mean_ms_a_frame_over_the_window() -> None:
                                                               "background.reanchor", "match.track"))
 
 
-def test_matches_per_frame_is_the_mean_over_the_window() -> None:
-    before, after = {"frames": 100, "matches": 1000}, {"frames": 150, "matches": 1000 + 50 * 250}
-    assert matches_per_frame(before, after) == 250.0
-    assert matches_per_frame(after, after) is None
+def test_a_per_frame_count_is_the_mean_over_the_window() -> None:
+    before = {"frames": 100, "matches": 1000, "tracking:prediction_retracked": 7}
+    after = {"frames": 150, "matches": 1000 + 50 * 250, "tracking:prediction_retracked": 7 + 12}
+    assert mean_per_frame(before, after) == 250.0
+    assert mean_per_frame(before, after, "tracking:prediction_retracked") == 0.24
+    assert mean_per_frame(after, after) is None
 
 
 @pytest.mark.e2e
@@ -152,7 +154,7 @@ def test_bench_pipeline_runs_the_system_and_reports_every_stage(tmp_path: Path) 
     assert set(split) == {"tracked", "topped_up", "full", "reanchored", "prediction_dropped"} and \
         all(v >= 0 for v in split.values())
     assert split["tracked"] + split["topped_up"] + split["full"] >= 1 and report["tracking"] is True
-    assert report["matcher_matches_per_frame"] > 0
+    assert report["matcher_matches_per_frame"] > 0 and report["matcher_retracked_per_frame"] >= 0
     assert report["dropped_before_estimator"] == report["frames_dropped"]["pose"]
     errors = report["estimate_error"]
     assert errors["samples"] == 0 or 0.0 <= errors["position_mm_p50"] <= errors["position_mm_p99"]

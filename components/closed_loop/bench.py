@@ -284,7 +284,9 @@ def _measure(options: BenchOptions, supervisor, trace: PipelineTrace, probe: _Pr
         result["cpu_percent_of_one_core"] = cpu_percent(before, after, wall)
         result["matcher_frames"] = matcher_split(modes_before, modes_after)
         result["matcher_time_ms_per_frame"] = matcher_time_split(modes_before, modes_after)
-        result["matcher_matches_per_frame"] = matches_per_frame(modes_before, modes_after)
+        result["matcher_matches_per_frame"] = mean_per_frame(modes_before, modes_after)
+        result["matcher_retracked_per_frame"] = mean_per_frame(modes_before, modes_after,
+                                                                  "tracking:prediction_retracked")
         with probe._score_lock:  # noqa: SLF001 - the probe's own lock
             errors = probe.score.estimate_error_summary()
         result["estimate_error"] = errors  # with the worst five poses, for diagnosis
@@ -324,10 +326,12 @@ def matcher_time_split(before: dict[str, int], after: dict[str, int]) -> dict[st
             for step in (*MATCHER_STEPS, *substeps)}
 
 
-def matches_per_frame(before: dict[str, int], after: dict[str, int]) -> float | None:
-    """The matcher's mean correspondences a frame over the window (its status counter `matches`)."""
+def mean_per_frame(before: dict[str, int], after: dict[str, int], counter: str = "matches") -> float | None:
+    """The matcher's mean of a per-frame count over the window: its correspondences (status counter `matches`),
+    or another counter of things in its frames (the tracks followed again without the motion prediction,
+    `tracking:prediction_retracked`)."""
     frames = after.get("frames", 0) - before.get("frames", 0)
-    return None if frames <= 0 else round((after.get("matches", 0) - before.get("matches", 0)) / frames, 1)
+    return None if frames <= 0 else round((after.get(counter, 0) - before.get(counter, 0)) / frames, 2)
 
 
 def run_bench(options: BenchOptions, argv: list[str]) -> int:
@@ -459,7 +463,10 @@ def format_markdown(result: dict[str, object]) -> str:
         text += ("; in the re-anchoring thread (its CPU), " + ", ".join(
             f"{step} {value:.2f}" for step, value in background.items()) if background else "")
         matches = result.get("matcher_matches_per_frame")
-        text += f"; {matches:g} matches a frame." if matches is not None else "."
+        text += f"; {matches:g} matches a frame" if matches is not None else ""
+        retracked = result.get("matcher_retracked_per_frame")
+        text += (f", {retracked:g} of them followed again with the whole pyramid (the motion prediction's "
+                 "correction too large)." if retracked is not None else ".")
     if errors.get("samples"):
         text += (f" Estimate error against ground truth: position p50 {errors['position_mm_p50']:.2f} mm, "
                  f"p99 {errors['position_mm_p99']:.2f} mm; heading p50 {errors['heading_deg_p50']:.3f}°, "

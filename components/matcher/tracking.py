@@ -19,11 +19,12 @@ costs a few milliseconds:
    (`predict_motion`): an affine map fitted to the last frame's followed tracks,
    scaled by the stamps' intervals (a dropped frame doubles it).  What is left
    is a pixel or two of acceleration, which `predicted_levels` pyramid levels
-   follow; each level costs Lucas–Kanade about as much as the finest, so one
-   instead of three is half of the frame's largest step.  A track the shallow
-   pyramid loses is followed again with the whole pyramid from where it was,
-   and when the tracks' median correction from the prediction exceeds
-   `prediction_max_px` (the motion changed: a stop, a turn) all of them are.
+   (by default the finest alone) follow; each level costs Lucas–Kanade about
+   as much as the finest, so one instead of four is most of the frame's
+   largest step.  A track the shallow pyramid loses, or moves further than
+   `prediction_max_px` from its prediction (near the edge of its reach), is
+   followed again with the whole pyramid from where it was, and when more
+   than half the tracks are (the motion changed: a stop, a turn) all of them are.
 2. **Check each track against its model point**, not against the previous
    frame, on every `describe_every`-th tracked frame (between, the verification
    guards every frame): first it is aligned onto its taught patch
@@ -131,9 +132,9 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         motion followed is about window × 2^levels pixels between frames).
     predict_motion: each track starts where the last frame's image motion (an affine map of its followed
         tracks), continued over the stamps' interval, puts it; predicted_levels: then this many pyramid levels
-        follow it (the motion left is the change of a frame's motion); prediction_max_px: a median correction
-        above this and the prediction is dropped for the frame: every track followed with pyramid_levels from
-        where it was (as is any track the shallow pyramid loses).
+        follow it (the motion left is the change of a frame's motion); prediction_max_px: a track they lose or
+        move further than this from its prediction is followed again with pyramid_levels from where it was, and
+        when more than half are, all are (the prediction is dropped for the frame).
     forward_backward_px: a track must come back this close to where it started.
     forward_backward_every: the backward pass runs on every this-many-th tracked frame (1: every
         frame); with describe_every equal, on the same frames as the descriptor check.
@@ -188,10 +189,11 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     window_px: Annotated[int, msgspec.Meta(ge=5, le=63)] = 11
     pyramid_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 3
     predict_motion: bool = True
-    # 1: Lucas–Kanade's basin at 1 level and an 11 px window is ~10 px, several times the prediction's error at
-    # parking speeds (a frame's change of motion: ~1 px); 0 would leave ~5 px.
-    predicted_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 1
-    prediction_max_px: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 3.0
+    # 0: the finest level alone, whose reach with an 11 px window is ~5 px; a track it moves more than
+    # prediction_max_px, half that, goes to the whole pyramid. The prediction's own error on the 15 recordings of
+    # the shipped scenarios (3 x 5, replayed): median 0.1-0.3 px, the tracks' p99 2.0-2.3 px on a frame's p99.
+    predicted_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 0
+    prediction_max_px: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 2.5
     forward_backward_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
     forward_backward_every: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 4
     max_descriptor_distance: Annotated[float, msgspec.Meta(ge=0.0)] = 64.0
@@ -801,22 +803,24 @@ class TrackingMatcher:
 
     def _flow_predicted(self, pixels: FloatArray, before: npt.NDArray[np.uint8], after: npt.NDArray[np.uint8],
                         predicted: FloatArray | None) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
-        """_flow from the predicted pixels with predicted_levels; the tracks it loses again with the whole pyramid
-        from where they were, and all of them when the median correction says the prediction was wrong."""
+        """_flow from the predicted pixels with predicted_levels. A track it loses, or corrects by more than
+        prediction_max_px (near the edge of the shallow pyramid's reach, where a wrong minimum is as near as the
+        right one), is followed again with the whole pyramid from where it was; all of them are when more than
+        half the tracks are (the median correction says the prediction was wrong)."""
         if predicted is None:
             return self._flow(pixels, before, after)
         settings = self.settings
         moved, ok = self._flow(pixels, before, after, initial=predicted, levels=settings.predicted_levels)
-        correction = moved[ok] - predicted[ok]
-        # The median correction above prediction_max_px, counted (half of them beyond it) rather than sorted.
-        beyond = np.count_nonzero(np.einsum("ij,ij->i", correction, correction) > settings.prediction_max_px ** 2)
-        if not ok.any() or 2 * beyond > len(correction):
+        correction = moved - predicted
+        again = ~ok | (np.einsum("ij,ij->i", correction, correction) > settings.prediction_max_px ** 2)
+        count = np.count_nonzero(again)
+        if 2 * count > len(again):
             self._count("prediction_dropped")
             return self._flow(pixels, before, after)
-        lost = np.flatnonzero(~ok)
-        if len(lost):
-            self._count("prediction_retracked", len(lost))
-            moved[lost], ok[lost] = self._flow(pixels[lost], before, after)
+        if count:
+            self._count("prediction_retracked", count)
+            rows = np.flatnonzero(again)
+            moved[rows], ok[rows] = self._flow(pixels[rows], before, after)
         return moved, ok
 
     def _flow(self, pixels: FloatArray, before: npt.NDArray[np.uint8], after: npt.NDArray[np.uint8], *,
