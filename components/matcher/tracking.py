@@ -190,8 +190,8 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     pyramid_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 3
     predict_motion: bool = True
     # 0: the finest level alone, whose reach with an 11 px window is ~5 px; a track it moves more than
-    # prediction_max_px, half that, goes to the whole pyramid. The prediction's own error on the 15 recordings of
-    # the shipped scenarios (3 x 5, replayed): median 0.1-0.3 px, the tracks' p99 2.0-2.3 px on a frame's p99.
+    # prediction_max_px, half that, goes to the whole pyramid (`objservo bench pipeline`: 0.01-0.02 tracks a
+    # frame of ~310, no frame without the prediction; the track step 1.0 ms a frame against 1.1-1.4 at level 1).
     predicted_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 0
     prediction_max_px: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 2.5
     forward_backward_px: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
