@@ -262,7 +262,7 @@ class FrameRate:
         """None until three intervals were seen."""
         if len(self._stamps) < 4:
             return None
-        # statistics.median of 15 Python floats: numpy's costs ~10x as much per frame for this size.
+        # statistics.median of 15 Python floats: 1.4 us; numpy's median of the diff, 17 us, every frame.
         stamps = list(self._stamps)
         return 1.0 / statistics.median(b - a for a, b in zip(stamps, stamps[1:]))
 
@@ -522,7 +522,8 @@ class TrackingMatcher:
 
     def events(self) -> dict[str, int]:
         """What the tracker counts since the last call: "prediction_dropped" (frames whose motion prediction was
-        dropped for the whole pyramid), "prediction_retracked" (tracks the shallow pyramid lost, followed again)."""
+        dropped for the whole pyramid), "prediction_retracked" (tracks the shallow pyramid lost or moved beyond
+        prediction_max_px, followed again with the whole pyramid)."""
         counted, self._events = self._events, {}
         return counted
 
