@@ -814,7 +814,7 @@ class TrackingMatcher:
         moved, ok = self._flow(pixels, before, after, initial=predicted, levels=settings.predicted_levels)
         correction = moved - predicted
         again = ~ok | (np.einsum("ij,ij->i", correction, correction) > settings.prediction_max_px ** 2)
-        count = np.count_nonzero(again)
+        count = int(np.count_nonzero(again))
         if 2 * count > len(again):
             self._count("prediction_dropped")
             return self._flow(pixels, before, after)
