@@ -675,3 +675,13 @@ def test_default_toml_documents_every_tracking_setting_at_its_default() -> None:
     defaults = msgspec.structs.asdict(TrackingSettings())
     assert set(documented) == set(defaults)
     assert documented == pytest.approx(defaults)
+
+
+def test_the_last_interval_is_between_the_two_newest_stamps_and_none_after_a_restart() -> None:
+    rate = FrameRate()
+    assert rate.last_interval_s is None
+    for stamp in (1.0, 1.04, 1.1):
+        rate.add(stamp)
+    assert rate.last_interval_s == pytest.approx(0.06)
+    rate.add(0.5)  # a stamp that goes back: nothing to measure an interval against
+    assert rate.last_interval_s is None

@@ -266,6 +266,11 @@ class FrameRate:
         stamps = list(self._stamps)
         return 1.0 / statistics.median(b - a for a, b in zip(stamps, stamps[1:]))
 
+    @property
+    def last_interval_s(self) -> float | None:
+        """The interval from the frame before the newest to the newest (None: fewer than two since a start)."""
+        return self._stamps[-1] - self._stamps[-2] if len(self._stamps) >= 2 else None
+
 
 @dataclass(frozen=True)
 class _Periods:
@@ -424,7 +429,6 @@ class TrackingMatcher:
         # The image motion from the frame before the previous one to the previous one (predict_motion), and
         # the stamps' interval from the previous frame to this one (None: unknown, taken as the motion's).
         self._motion: _ImageMotion | None = None
-        self._last_stamp_s: float | None = None
         self._interval_s: float | None = None
         self._events: dict[str, int] = {}  # counts since last asked (events())
 
@@ -478,11 +482,11 @@ class TrackingMatcher:
         self.between_frames()
         self._frames += 1
         self._between_done = False
+        self._interval_s = None
         if stamp_s is not None:
             self._frame_rate.add(stamp_s)
             self.periods = _Periods.of(settings, self._frame_rate.hz)
-        last, self._last_stamp_s = self._last_stamp_s, stamp_s
-        self._interval_s = None if stamp_s is None or last is None or stamp_s <= last else stamp_s - last
+            self._interval_s = self._frame_rate.last_interval_s
         merged, self._merged = self._merged, False
         if settings.enabled and self.tracking and self._previous is not None:
             result = self._track(gray, camera, time.perf_counter())
@@ -612,10 +616,10 @@ class TrackingMatcher:
         describe_now = self._tracked_frames % self.periods.describe_every == 0
         later = settings.checks_between_frames
         motion, self._motion = self._motion, None  # kept only if this frame's verification says what it is
-        predicted = None if motion is None or not settings.predict_motion else \
-            motion.predict(self._tracks.pixels, self._interval_s)
+        predicted = None if motion is None else motion.predict(self._tracks.pixels, self._interval_s)
         tracks, started_at = self._follow(self._tracks, self._previous, gray, round_trip=round_trip and not later,
                                           predicted=predicted)
+        # Fitted only when it is to be used: predict_motion off, there is never a motion to predict from.
         motion = _ImageMotion.fit(started_at, tracks.pixels, self._interval_s) if settings.predict_motion else None
         followed = time.perf_counter()
         if describe_now and not later:
